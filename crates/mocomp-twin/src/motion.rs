@@ -1,0 +1,414 @@
+//! Axial motion of the eye (depth, downward positive, um).
+//!
+//! - [`MotionSpec::Sinusoid`]: the paper's piezo linear stage, "closely
+//!   following a perfect sine wave" (period 5 s; 25, 50, 100 um).
+//! - [`MotionSpec::Physiological`]: breathing plus heartbeat with cycle-to-
+//!   cycle rate and amplitude variability. Defaults from the paper's
+//!   introduction (`../shared/reference/authors-setup.md`, Physiology): total
+//!   axial amplitude 81 +- 3.5 um seated or 21.3 +- 8 um lying down, heartbeat
+//!   ~1 Hz, breathing ~5 s.
+//! - [`MotionSpec::Recorded`]: a recorded trajectory (t_s, z_um) from CSV,
+//!   linearly interpolated and held at its ends.
+
+use crate::TwinError;
+use mocomp_core::Rng;
+use serde::{Deserialize, Serialize};
+use std::f64::consts::TAU;
+
+/// Configuration of the eye's axial motion.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "kind", rename_all = "snake_case", deny_unknown_fields)]
+pub enum MotionSpec {
+    /// z(t) = amplitude * sin(2 pi t / period + phase).
+    Sinusoid {
+        amplitude_um: f64,
+        period_s: f64,
+        #[serde(default)]
+        phase_rad: f64,
+        /// Draw the phase uniformly per seed instead of using `phase_rad`.
+        #[serde(default)]
+        random_phase: bool,
+    },
+    /// Breathing + heartbeat, randomised per seed.
+    Physiological {
+        /// Mean total amplitude (half of the peak-to-peak excursion).
+        total_amplitude_um: f64,
+        /// Between-subject SD of the total amplitude (drawn once per seed).
+        total_amplitude_sd_um: f64,
+        /// Share of the total amplitude due to the heartbeat (rest: breathing).
+        heart_share: f64,
+        /// Mean breathing period.
+        breathing_period_s: f64,
+        /// Mean heart period.
+        heart_period_s: f64,
+        /// Cycle-to-cycle coefficient of variation of both periods.
+        period_cv: f64,
+        /// Cycle-to-cycle coefficient of variation of both amplitudes.
+        amplitude_cv: f64,
+    },
+    /// A recorded trajectory.
+    Recorded {
+        /// Samples (t_s, z_um), strictly increasing in time.
+        samples: Vec<(f64, f64)>,
+    },
+}
+
+impl MotionSpec {
+    /// Checks ranges; names the offending field.
+    pub fn validate(&self) -> Result<(), TwinError> {
+        let bad = |f: &str, v: f64, need: &str| {
+            Err(TwinError::Config(format!("motion.{f} must be {need} (got {v})")))
+        };
+        match self {
+            MotionSpec::Sinusoid {
+                amplitude_um,
+                period_s,
+                phase_rad,
+                ..
+            } => {
+                if !(amplitude_um.is_finite() && *amplitude_um >= 0.0) {
+                    return bad("amplitude_um", *amplitude_um, "finite and >= 0");
+                }
+                if !(period_s.is_finite() && *period_s > 0.0) {
+                    return bad("period_s", *period_s, "finite and > 0");
+                }
+                if !phase_rad.is_finite() {
+                    return bad("phase_rad", *phase_rad, "finite");
+                }
+            }
+            MotionSpec::Physiological {
+                total_amplitude_um,
+                total_amplitude_sd_um,
+                heart_share,
+                breathing_period_s,
+                heart_period_s,
+                period_cv,
+                amplitude_cv,
+            } => {
+                for (f, v) in [
+                    ("total_amplitude_um", *total_amplitude_um),
+                    ("total_amplitude_sd_um", *total_amplitude_sd_um),
+                ] {
+                    if !(v.is_finite() && v >= 0.0) {
+                        return bad(f, v, "finite and >= 0");
+                    }
+                }
+                for (f, v) in [
+                    ("breathing_period_s", *breathing_period_s),
+                    ("heart_period_s", *heart_period_s),
+                ] {
+                    if !(v.is_finite() && v > 0.0) {
+                        return bad(f, v, "finite and > 0");
+                    }
+                }
+                for (f, v) in [
+                    ("heart_share", *heart_share),
+                    ("period_cv", *period_cv),
+                    ("amplitude_cv", *amplitude_cv),
+                ] {
+                    if !(v.is_finite() && (0.0..=1.0).contains(&v)) {
+                        return bad(f, v, "in 0..=1");
+                    }
+                }
+            }
+            MotionSpec::Recorded { samples } => {
+                if samples.len() < 2 {
+                    return Err(TwinError::Config(
+                        "motion.samples: a recorded trajectory needs at least 2 samples".into(),
+                    ));
+                }
+                for (i, w) in samples.windows(2).enumerate() {
+                    if !(w[0].0.is_finite() && w[0].1.is_finite() && w[1].1.is_finite()) {
+                        return Err(TwinError::Config(format!(
+                            "motion.samples[{i}]: non-finite value"
+                        )));
+                    }
+                    if !(w[1].0 > w[0].0) {
+                        return Err(TwinError::Config(format!(
+                            "motion.samples[{}]: time {} s is not after {} s",
+                            i + 1,
+                            w[1].0,
+                            w[0].0
+                        )));
+                    }
+                }
+            }
+        }
+        Ok(())
+    }
+}
+
+/// Parses a recorded trajectory CSV with columns `t_s,z_um` (a header line
+/// is optional; `#` starts a comment).
+pub fn parse_trajectory_csv(text: &str) -> Result<Vec<(f64, f64)>, TwinError> {
+    let mut out = Vec::new();
+    for (n, line) in text.lines().enumerate() {
+        let line = line.trim();
+        if line.is_empty() || line.starts_with('#') {
+            continue;
+        }
+        let mut it = line.split(',').map(str::trim);
+        let (a, b) = (it.next().unwrap_or(""), it.next().unwrap_or(""));
+        match (a.parse::<f64>(), b.parse::<f64>()) {
+            (Ok(t), Ok(z)) => out.push((t, z)),
+            _ if out.is_empty() && n == 0 => continue, // header
+            _ => {
+                return Err(TwinError::Config(format!(
+                    "trajectory CSV line {}: expected `t_s,z_um`, got `{line}`",
+                    n + 1
+                )))
+            }
+        }
+    }
+    let spec = MotionSpec::Recorded { samples: out };
+    spec.validate()?;
+    match spec {
+        MotionSpec::Recorded { samples } => Ok(samples),
+        _ => unreachable!(),
+    }
+}
+
+/// A motion profile realised for one seed: z(t) and dz/dt, sampled densely
+/// so that evaluation is cheap and exactly reproducible.
+#[derive(Debug, Clone)]
+pub struct Motion {
+    kind: Realised,
+}
+
+#[derive(Debug, Clone)]
+enum Realised {
+    Sine { a_um: f64, w: f64, phase: f64 },
+    Table { dt_s: f64, z_um: Vec<f64> },
+    Points(Vec<(f64, f64)>),
+}
+
+/// Sample rate of tabulated physiological motion.
+const TABLE_DT_S: f64 = 1e-3;
+
+impl Motion {
+    /// Realises `spec` for `seed` over `[0, duration_s]`.
+    pub fn new(spec: &MotionSpec, seed: u64, duration_s: f64) -> Result<Self, TwinError> {
+        spec.validate()?;
+        let mut rng = Rng::derive(seed, "motion");
+        let kind = match spec {
+            MotionSpec::Sinusoid {
+                amplitude_um,
+                period_s,
+                phase_rad,
+                random_phase,
+            } => Realised::Sine {
+                a_um: *amplitude_um,
+                w: TAU / period_s,
+                phase: if *random_phase {
+                    rng.range(0.0, TAU)
+                } else {
+                    *phase_rad
+                },
+            },
+            MotionSpec::Physiological {
+                total_amplitude_um,
+                total_amplitude_sd_um,
+                heart_share,
+                breathing_period_s,
+                heart_period_s,
+                period_cv,
+                amplitude_cv,
+            } => {
+                let total = rng
+                    .gauss(*total_amplitude_um, *total_amplitude_sd_um)
+                    .max(0.25 * total_amplitude_um);
+                let n = ((duration_s + 2.0) / TABLE_DT_S).ceil() as usize + 1;
+                let breath = quasi_periodic(
+                    &mut rng,
+                    n,
+                    total * (1.0 - heart_share),
+                    *breathing_period_s,
+                    *period_cv,
+                    *amplitude_cv,
+                    breath_wave,
+                );
+                let heart = quasi_periodic(
+                    &mut rng,
+                    n,
+                    total * heart_share,
+                    *heart_period_s,
+                    *period_cv,
+                    *amplitude_cv,
+                    heart_wave,
+                );
+                Realised::Table {
+                    dt_s: TABLE_DT_S,
+                    z_um: breath.iter().zip(&heart).map(|(b, h)| b + h).collect(),
+                }
+            }
+            MotionSpec::Recorded { samples } => Realised::Points(samples.clone()),
+        };
+        Ok(Self { kind })
+    }
+
+    /// Displacement at `t_s` (um, downward positive).
+    pub fn z_um(&self, t_s: f64) -> f64 {
+        match &self.kind {
+            Realised::Sine { a_um, w, phase } => a_um * (w * t_s + phase).sin(),
+            Realised::Table { dt_s, z_um } => {
+                let p = (t_s / dt_s).max(0.0);
+                let i = (p as usize).min(z_um.len() - 2);
+                let f = (p - i as f64).min(1.0);
+                z_um[i] * (1.0 - f) + z_um[i + 1] * f
+            }
+            Realised::Points(pts) => interp_points(pts, t_s),
+        }
+    }
+
+    /// Velocity at `t_s` (um/s).
+    pub fn v_um_per_s(&self, t_s: f64) -> f64 {
+        match &self.kind {
+            Realised::Sine { a_um, w, phase } => a_um * w * (w * t_s + phase).cos(),
+            _ => {
+                let h = 1e-3;
+                (self.z_um(t_s + h) - self.z_um(t_s - h)) / (2.0 * h)
+            }
+        }
+    }
+
+    /// Mean absolute velocity over `[0, duration_s]`. For a sinusoid this is
+    /// exactly the paper's V_retina = 4 A / T (Eq. 1).
+    pub fn mean_abs_velocity_um_per_s(&self, duration_s: f64) -> f64 {
+        if let Realised::Sine { a_um, w, .. } = self.kind {
+            return 4.0 * a_um * w / TAU;
+        }
+        let n = (duration_s / 1e-3).max(1.0) as usize;
+        let mut acc = 0.0;
+        let mut prev = self.z_um(0.0);
+        for i in 1..=n {
+            let z = self.z_um(i as f64 * 1e-3);
+            acc += (z - prev).abs();
+            prev = z;
+        }
+        acc / duration_s.max(1e-9)
+    }
+}
+
+fn interp_points(pts: &[(f64, f64)], t: f64) -> f64 {
+    if t <= pts[0].0 {
+        return pts[0].1;
+    }
+    let last = pts[pts.len() - 1];
+    if t >= last.0 {
+        return last.1;
+    }
+    let i = pts.partition_point(|p| p.0 <= t);
+    let (a, b) = (pts[i - 1], pts[i]);
+    a.1 + (b.1 - a.1) * (t - a.0) / (b.0 - a.0)
+}
+
+/// Breathing: a smooth, slightly asymmetric cycle (inspiration shorter than
+/// expiration), unit amplitude, zero mean over a cycle.
+fn breath_wave(phase: f64) -> f64 {
+    (phase).sin() + 0.15 * (2.0 * phase).sin()
+}
+
+/// Cardiac pulse: a sharp systolic rise and slower decay, built from the
+/// first three harmonics (unit amplitude, approximately).
+fn heart_wave(phase: f64) -> f64 {
+    0.8 * phase.sin() + 0.3 * (2.0 * phase - 0.6).sin() + 0.12 * (3.0 * phase - 1.2).sin()
+}
+
+/// A quasi-periodic signal: each cycle draws its period and amplitude.
+fn quasi_periodic(
+    rng: &mut Rng,
+    n: usize,
+    amp: f64,
+    period_s: f64,
+    period_cv: f64,
+    amp_cv: f64,
+    wave: fn(f64) -> f64,
+) -> Vec<f64> {
+    let mut out = Vec::with_capacity(n);
+    let mut phase = rng.range(0.0, TAU);
+    let draw_p = |rng: &mut Rng| (period_s * (1.0 + period_cv * rng.normal())).max(0.3 * period_s);
+    let draw_a = |rng: &mut Rng| (amp * (1.0 + amp_cv * rng.normal())).max(0.0);
+    let (mut p, mut a) = (draw_p(rng), draw_a(rng));
+    let (mut a_prev, mut cycle_pos) = (a, phase / TAU);
+    for _ in 0..n {
+        // Blend amplitude within the cycle so z(t) stays continuous.
+        let ai = a_prev + (a - a_prev) * cycle_pos.clamp(0.0, 1.0);
+        out.push(ai * wave(phase));
+        phase += TAU * TABLE_DT_S / p;
+        cycle_pos += TABLE_DT_S / p;
+        if phase >= TAU {
+            phase -= TAU;
+            cycle_pos = 0.0;
+            a_prev = a;
+            p = draw_p(rng);
+            a = draw_a(rng);
+        }
+    }
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn sine(a: f64, t: f64) -> MotionSpec {
+        MotionSpec::Sinusoid {
+            amplitude_um: a,
+            period_s: t,
+            phase_rad: 0.0,
+            random_phase: false,
+        }
+    }
+
+    #[test]
+    fn sinusoid_and_paper_velocity() {
+        let m = Motion::new(&sine(100.0, 5.0), 1, 60.0).unwrap();
+        assert!((m.z_um(1.25) - 100.0).abs() < 1e-9);
+        // Paper Eq. 1: 4 x 100 um / 5 s = 80 um/s = 0.08 mm/s.
+        assert!((m.mean_abs_velocity_um_per_s(60.0) - 80.0).abs() < 1e-9);
+        assert!((m.v_um_per_s(0.0) - 100.0 * TAU / 5.0).abs() < 1e-9);
+    }
+
+    #[test]
+    fn physiological_is_deterministic_and_sized() {
+        let spec = MotionSpec::Physiological {
+            total_amplitude_um: 81.0,
+            total_amplitude_sd_um: 3.5,
+            heart_share: 0.75,
+            breathing_period_s: 5.0,
+            heart_period_s: 1.0,
+            period_cv: 0.05,
+            amplitude_cv: 0.05,
+        };
+        let a = Motion::new(&spec, 4, 30.0).unwrap();
+        let b = Motion::new(&spec, 4, 30.0).unwrap();
+        let (mut lo, mut hi) = (f64::MAX, f64::MIN);
+        for i in 0..3000 {
+            let t = i as f64 * 0.01;
+            assert_eq!(a.z_um(t).to_bits(), b.z_um(t).to_bits());
+            lo = lo.min(a.z_um(t));
+            hi = hi.max(a.z_um(t));
+        }
+        let half_pp = 0.5 * (hi - lo);
+        assert!(half_pp > 50.0 && half_pp < 130.0, "half peak-to-peak {half_pp}");
+    }
+
+    #[test]
+    fn recorded_csv_interpolates_and_rejects_garbage() {
+        let pts = parse_trajectory_csv("t_s,z_um\n0,0\n1,10\n2,0\n").unwrap();
+        let m = Motion::new(&MotionSpec::Recorded { samples: pts }, 0, 2.0).unwrap();
+        assert!((m.z_um(0.5) - 5.0).abs() < 1e-12);
+        assert!((m.z_um(5.0) - 0.0).abs() < 1e-12);
+        assert!(parse_trajectory_csv("0,0\n1,x\n").is_err());
+        assert!(parse_trajectory_csv("0,0\n0,1\n").is_err());
+        assert!(parse_trajectory_csv("0,NaN\n1,1\n").is_err());
+    }
+
+    #[test]
+    fn bad_sinusoid_values_are_named() {
+        let e = sine(f64::NAN, 5.0).validate().unwrap_err().to_string();
+        assert!(e.contains("amplitude_um"), "{e}");
+        let e = sine(10.0, -1.0).validate().unwrap_err().to_string();
+        assert!(e.contains("period_s"), "{e}");
+    }
+}
