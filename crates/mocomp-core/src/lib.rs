@@ -14,6 +14,7 @@ mod device;
 mod error;
 mod geometry;
 mod image;
+mod par;
 mod rng;
 mod stats;
 
@@ -22,6 +23,7 @@ pub use device::{ScanSource, TipPosition, TipRobot, TipVelocity};
 pub use error::CoreError;
 pub use geometry::ScanGeometry;
 pub use image::{B5Scan, BScan, Label, LabelMap};
+pub use par::parallel_for_each;
 pub use rng::Rng;
 pub use stats::{median_in_place, percentile_sorted};
 

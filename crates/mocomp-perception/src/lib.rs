@@ -1,1 +1,64 @@
+//! Perception: segmenters (B5-scan -> label maps) and surface analysis
+//! (label maps -> top-surface point cloud -> ILM depth, needle tip, relative
+//! depth, quality figures). Pure algorithms: no I/O, no clock.
 
+mod classical;
+mod oracle;
+mod surfaces;
+
+pub use classical::{ClassicalParams, ClassicalSegmenter};
+pub use oracle::OracleSegmenter;
+pub use surfaces::{ScanMeasurement, SurfaceAnalyzer, Surfaces, TipEstimate};
+
+use mocomp_core::{B5Scan, LabelMap};
+use thiserror::Error;
+
+/// Errors of the perception crate.
+#[derive(Debug, Error, Clone, PartialEq)]
+pub enum PerceptionError {
+    /// The scan's size or B-scan count is wrong.
+    #[error("bad scan: {0}")]
+    BadScan(String),
+    /// The oracle was given a scan without ground truth.
+    #[error("the oracle segmenter needs ground truth, and this scan has none (real scans never do)")]
+    NoTruth,
+    /// Output buffers do not match the scan.
+    #[error("label buffers do not match the scan: {0}")]
+    Buffers(String),
+}
+
+/// Turns the B-scans of a B5-scan into label maps (authors' convention:
+/// 0 background, 1 needle, 2 ILM, 3 RPE; only top surfaces matter). A
+/// segmenter gets the whole B5-scan so that it can batch.
+pub trait Segmenter: Send {
+    /// Short name for logs and metrics.
+    fn name(&self) -> &'static str;
+    /// Whether it reads pixels (the oracle only reads ground truth).
+    fn needs_pixels(&self) -> bool {
+        true
+    }
+    /// Writes one label map per B-scan into `out` (caller-owned).
+    fn segment(&mut self, scan: &B5Scan, out: &mut [LabelMap]) -> Result<(), PerceptionError>;
+}
+
+pub(crate) fn check_buffers(scan: &B5Scan, out: &[LabelMap]) -> Result<(), PerceptionError> {
+    if out.len() != scan.bscans.len() {
+        return Err(PerceptionError::Buffers(format!(
+            "{} label maps for {} B-scans",
+            out.len(),
+            scan.bscans.len()
+        )));
+    }
+    for (b, (img, lab)) in scan.bscans.iter().zip(out).enumerate() {
+        if img.a_scans() != lab.a_scans() || img.rows() != lab.rows() {
+            return Err(PerceptionError::Buffers(format!(
+                "B-scan {b}: image {}x{} vs labels {}x{}",
+                img.a_scans(),
+                img.rows(),
+                lab.a_scans(),
+                lab.rows()
+            )));
+        }
+    }
+    Ok(())
+}

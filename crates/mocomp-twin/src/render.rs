@@ -52,7 +52,7 @@ const T1: f32 = 3.0;
 const LUT_N: usize = 6400;
 const TILE_COLS: usize = 1024;
 /// Rows of the needle's visible specular band (and its label band).
-pub const NEEDLE_BAND_ROWS: usize = 5;
+pub const NEEDLE_BAND_ROWS: usize = 8;
 /// Rows of the RPE label band.
 pub const RPE_BAND_ROWS: usize = 8;
 
@@ -189,13 +189,15 @@ impl Renderer {
             let rpe_end = (rpe_r + RPE_BAND_ROWS).min(rows);
             lab[ilm_r.min(shadow_from)..rpe_r.min(shadow_from)].fill(Label::Ilm as u8);
             lab[rpe_r.min(shadow_from)..rpe_end.min(shadow_from)].fill(Label::Rpe as u8);
-            if let Some(n) = ntop {
-                if n > -(NEEDLE_BAND_ROWS as f32) {
-                    let end = (shadow_from + NEEDLE_BAND_ROWS).min(rows);
-                    if n >= 0.0 {
-                        lab[shadow_from..end].fill(Label::Needle as u8);
-                    }
-                }
+            // The needle's visible top band (only where it is inside the window).
+            let band = ntop.map(|n| {
+                let top = n.ceil();
+                let lo = top.max(0.0) as usize;
+                let hi = ((top + NEEDLE_BAND_ROWS as f32).max(0.0) as usize).min(rows);
+                (top, lo.min(rows), hi)
+            });
+            if let Some((_, lo, hi)) = band {
+                lab[lo..hi.max(lo)].fill(Label::Needle as u8);
             }
             let Some(img) = image.as_deref_mut() else {
                 continue;
@@ -224,12 +226,12 @@ impl Renderer {
                 out[r] = clamp_u8(floor - roll_per_row * r as f32 + sp[r] as f32);
             }
             if shadow_from < rows {
-                let band_end = (shadow_from + NEEDLE_BAND_ROWS).min(rows);
-                for (r, o) in out.iter_mut().enumerate().take(band_end).skip(shadow_from) {
-                    let k = (r - shadow_from) as f32;
-                    *o = clamp_u8(245.0 - 6.0 * k + 0.25 * sp[r] as f32);
+                let (top, lo, hi) = band.unwrap_or((0.0, rows, rows));
+                for (r, o) in out.iter_mut().enumerate().take(hi).skip(lo) {
+                    let k = r as f32 - top;
+                    *o = clamp_u8(250.0 - 9.0 * k + 0.3 * sp[r] as f32);
                 }
-                for (r, o) in out.iter_mut().enumerate().skip(band_end) {
+                for (r, o) in out.iter_mut().enumerate().skip(hi.max(shadow_from)) {
                     *o = clamp_u8(floor * 0.8 + sp[r] as f32);
                 }
             }

@@ -427,7 +427,7 @@ impl Twin {
             };
             renderer.render(&s, shadow, &mut rng, render_pixels.then_some(img), lab);
         };
-        parallel_for_each(jobs, work);
+        mocomp_core::parallel_for_each(jobs, 2, work);
         self.ready = Some(out);
         self.seq += 1;
         self.frame_start_s += self.frame_period_s;
@@ -444,31 +444,6 @@ impl Twin {
     pub fn recycle(&mut self, scan: B5Scan) {
         self.spare = Some(scan);
     }
-}
-
-/// Runs `f` over `jobs` on up to two threads; results do not depend on the
-/// split because every job is independent and seeds its own RNG.
-fn parallel_for_each<T: Send, F: Fn(T) + Sync>(jobs: Vec<T>, f: F) {
-    let threads = std::thread::available_parallelism().map_or(1, |n| n.get()).min(4);
-    if threads <= 1 || jobs.len() <= 1 {
-        jobs.into_iter().for_each(f);
-        return;
-    }
-    let mut buckets: Vec<Vec<T>> = (0..threads).map(|_| Vec::new()).collect();
-    for (i, j) in jobs.into_iter().enumerate() {
-        buckets[i % threads].push(j);
-    }
-    let f = &f;
-    std::thread::scope(|s| {
-        let mut it = buckets.into_iter();
-        let first = it.next();
-        for b in it {
-            s.spawn(move || b.into_iter().for_each(f));
-        }
-        if let Some(b) = first {
-            b.into_iter().for_each(f);
-        }
-    });
 }
 
 impl ScanSource for Twin {
