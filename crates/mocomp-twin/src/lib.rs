@@ -18,7 +18,7 @@ pub use motion::{parse_trajectory_csv, Motion, MotionSpec};
 pub use render::{NeedlePose, Renderer};
 pub use robot::RobotSpec;
 pub use timing::TimingSpec;
-pub use twin::{NeedleSpec, TissueSpec, Twin, TwinSpec, TwinTruth};
+pub use twin::{NeedleSpec, TissueSpec, Twin, TwinSpec, TwinTruth, DT_S};
 
 use thiserror::Error;
 

@@ -1,0 +1,304 @@
+//! Experiment configuration: one TOML file, parsed into validated structs
+//! (`deny_unknown_fields` everywhere; no string-keyed settings).
+
+use crate::ExperimentError;
+use mocomp_twin::{MotionSpec, TwinSpec};
+use serde::{Deserialize, Serialize};
+
+/// A whole experiment.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ExperimentConfig {
+    /// Short name (presets use theirs).
+    pub name: String,
+    /// What the experiment reproduces.
+    #[serde(default)]
+    pub description: String,
+    /// Master seed: the same seed gives bit-identical outputs.
+    #[serde(default = "default_seed")]
+    pub seed: u64,
+    /// Simulated duration of a hold-distance run (s).
+    #[serde(default = "default_duration")]
+    pub duration_s: f64,
+    /// Eye motion.
+    pub motion: MotionSpec,
+    /// What the robot is asked to do.
+    pub task: TaskConfig,
+    /// Which controller compensates the motion.
+    #[serde(default)]
+    pub controller: ControllerConfig,
+    /// Which segmenter reads the scans.
+    #[serde(default)]
+    pub segmenter: SegmenterConfig,
+    /// Digital-twin parameters (all defaulted; see docs/twin.md).
+    #[serde(default)]
+    pub twin: TwinSpec,
+    /// Output sampling.
+    #[serde(default)]
+    pub output: OutputConfig,
+}
+
+fn default_seed() -> u64 {
+    1
+}
+fn default_duration() -> f64 {
+    60.0
+}
+
+/// The task.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "kind", rename_all = "snake_case", deny_unknown_fields)]
+pub enum TaskConfig {
+    /// Paper experiment 1: keep the starting tip-to-retina distance.
+    HoldDistance {
+        /// Start height of the tip above the ILM, drawn uniformly (um).
+        start_height_um: [f64; 2],
+    },
+    /// Paper experiment 2: insert, then compensate while injecting.
+    Injection {
+        /// Number of injections (each a fresh eye, phase and height).
+        trials: usize,
+        /// Start height above the ILM, drawn uniformly (um).
+        start_height_um: [f64; 2],
+        /// Target relative depth (authors' code: 0.4).
+        target_depth: f64,
+        /// Insertion speed limit along the needle (authors: 0.4 mm/s).
+        vmax_mm_per_s: f64,
+        /// Stop tolerance, fraction of the target (authors: 0.1).
+        tolerance: f64,
+        /// Retraction speed on overshoot (authors: 0.2 mm/s).
+        retract_mm_per_s: f64,
+        /// Injected volume (paper: 0.1 ml).
+        volume_ml: f64,
+        /// Pump rate (paper: 1 ml/min).
+        rate_ml_per_min: f64,
+        /// Give up inserting after this long (s).
+        insertion_timeout_s: f64,
+    },
+}
+
+/// Controller selection.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "kind", rename_all = "snake_case", deny_unknown_fields)]
+pub enum ControllerConfig {
+    /// The paper's scan-to-scan direction rule.
+    Paper {
+        /// V = speed_factor x 4A/T (paper Eq. 1; 4A/T is the motion's mean
+        /// absolute velocity, which also defines it for non-sinusoids).
+        #[serde(default = "one")]
+        speed_factor: f64,
+        /// Override V directly (mm/s); `speed_factor` then scales it.
+        #[serde(default)]
+        speed_mm_per_s: Option<f64>,
+        /// Dead band on the scan-to-scan ILM change (paper: 1 um).
+        #[serde(default = "one")]
+        threshold_um: f64,
+    },
+}
+
+fn one() -> f64 {
+    1.0
+}
+
+impl Default for ControllerConfig {
+    fn default() -> Self {
+        ControllerConfig::Paper {
+            speed_factor: 1.0,
+            speed_mm_per_s: None,
+            threshold_um: 1.0,
+        }
+    }
+}
+
+impl ControllerConfig {
+    /// Name used on the command line.
+    pub fn kind_name(&self) -> &'static str {
+        match self {
+            ControllerConfig::Paper { .. } => "paper",
+        }
+    }
+}
+
+/// Segmenter selection.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "kind", rename_all = "snake_case", deny_unknown_fields)]
+pub enum SegmenterConfig {
+    /// Training-free detector on the rendered pixels.
+    Classical,
+    /// The twin's ground truth with injected wrong scans.
+    Oracle {
+        #[serde(default)]
+        error_rate: f64,
+    },
+}
+
+impl Default for SegmenterConfig {
+    fn default() -> Self {
+        SegmenterConfig::Classical
+    }
+}
+
+/// Output sampling.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct OutputConfig {
+    /// Period of the time series rows (s).
+    pub sample_period_s: f64,
+}
+
+impl Default for OutputConfig {
+    fn default() -> Self {
+        Self {
+            sample_period_s: 0.01,
+        }
+    }
+}
+
+fn err(msg: String) -> ExperimentError {
+    ExperimentError::Config(msg)
+}
+
+fn pair(name: &str, p: [f64; 2], lo: f64, hi: f64) -> Result<(), ExperimentError> {
+    if p.iter().all(|v| v.is_finite() && *v >= lo && *v <= hi) && p[0] <= p[1] {
+        Ok(())
+    } else {
+        Err(err(format!(
+            "{name} must be an ordered pair within {lo}..={hi} (got {p:?})"
+        )))
+    }
+}
+
+fn num(name: &str, v: f64, lo: f64, hi: f64) -> Result<(), ExperimentError> {
+    if v.is_finite() && v >= lo && v <= hi {
+        Ok(())
+    } else {
+        Err(err(format!("{name} must be within {lo}..={hi} (got {v})")))
+    }
+}
+
+impl ExperimentConfig {
+    /// Parses and validates a TOML document.
+    pub fn from_toml(text: &str) -> Result<Self, ExperimentError> {
+        let cfg: ExperimentConfig =
+            toml::from_str(text).map_err(|e| err(format!("malformed config: {e}")))?;
+        cfg.validate()?;
+        Ok(cfg)
+    }
+
+    /// Serialises back to TOML (what `--print-config` shows).
+    pub fn to_toml(&self) -> String {
+        toml::to_string_pretty(self).unwrap_or_else(|e| format!("# cannot serialise: {e}\n"))
+    }
+
+    /// Checks every value; the message names the field.
+    pub fn validate(&self) -> Result<(), ExperimentError> {
+        num("duration_s", self.duration_s, 0.5, 36_000.0)?;
+        self.motion
+            .validate()
+            .map_err(|e| err(e.to_string()))?;
+        self.twin.validate().map_err(|e| err(e.to_string()))?;
+        num("output.sample_period_s", self.output.sample_period_s, 0.001, 1.0)?;
+        match &self.task {
+            TaskConfig::HoldDistance { start_height_um } => {
+                pair("task.start_height_um", *start_height_um, 0.0, 2000.0)?;
+            }
+            TaskConfig::Injection {
+                trials,
+                start_height_um,
+                target_depth,
+                vmax_mm_per_s,
+                tolerance,
+                retract_mm_per_s,
+                volume_ml,
+                rate_ml_per_min,
+                insertion_timeout_s,
+            } => {
+                if *trials == 0 || *trials > 100_000 {
+                    return Err(err(format!("task.trials must be in 1..=100000 (got {trials})")));
+                }
+                pair("task.start_height_um", *start_height_um, 0.0, 2000.0)?;
+                num("task.target_depth", *target_depth, 0.01, 0.99)?;
+                num("task.vmax_mm_per_s", *vmax_mm_per_s, 1e-3, 5.0)?;
+                num("task.tolerance", *tolerance, 0.0, 1.0)?;
+                num("task.retract_mm_per_s", *retract_mm_per_s, 0.0, 5.0)?;
+                num("task.volume_ml", *volume_ml, 1e-6, 10.0)?;
+                num("task.rate_ml_per_min", *rate_ml_per_min, 1e-3, 100.0)?;
+                num("task.insertion_timeout_s", *insertion_timeout_s, 0.5, 3600.0)?;
+            }
+        }
+        match &self.controller {
+            ControllerConfig::Paper {
+                speed_factor,
+                speed_mm_per_s,
+                threshold_um,
+            } => {
+                num("controller.speed_factor", *speed_factor, 0.0, 100.0)?;
+                num("controller.threshold_um", *threshold_um, 0.0, 1000.0)?;
+                if let Some(v) = speed_mm_per_s {
+                    num("controller.speed_mm_per_s", *v, 0.0, 5.0)?;
+                }
+            }
+        }
+        if let SegmenterConfig::Oracle { error_rate } = self.segmenter {
+            num("segmenter.error_rate", error_rate, 0.0, 1.0)?;
+        }
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const MINIMAL: &str = r#"
+name = "t"
+[motion]
+kind = "sinusoid"
+amplitude_um = 25.0
+period_s = 5.0
+[task]
+kind = "hold_distance"
+start_height_um = [100.0, 300.0]
+"#;
+
+    #[test]
+    fn minimal_config_parses_with_defaults_and_round_trips() {
+        let c = ExperimentConfig::from_toml(MINIMAL).unwrap();
+        assert_eq!(c.seed, 1);
+        assert_eq!(c.duration_s, 60.0);
+        assert_eq!(c.segmenter, SegmenterConfig::Classical);
+        let back = ExperimentConfig::from_toml(&c.to_toml()).unwrap();
+        assert_eq!(back, c);
+    }
+
+    #[test]
+    fn unknown_keys_are_rejected_everywhere() {
+        for bad in [
+            format!("{MINIMAL}\nbogus = 1\n"),
+            MINIMAL.replace("period_s = 5.0", "period_s = 5.0\nwobble = 2"),
+            format!("{MINIMAL}\n[twin.robot]\nlatency = 0.1\n"),
+            format!("{MINIMAL}\n[controller]\nkind = \"paper\"\nspeed = 2\n"),
+        ] {
+            let e = ExperimentConfig::from_toml(&bad).unwrap_err().to_string();
+            assert!(e.contains("unknown"), "{e}");
+        }
+    }
+
+    #[test]
+    fn bad_values_name_the_field() {
+        let cases = [
+            ("period_s = 5.0", "period_s = -5.0", "period_s"),
+            ("amplitude_um = 25.0", "amplitude_um = nan", "amplitude_um"),
+            ("amplitude_um = 25.0", "amplitude_um = -1.0", "amplitude_um"),
+            ("[100.0, 300.0]", "[300.0, 100.0]", "start_height_um"),
+        ];
+        for (from, to, field) in cases {
+            let e = ExperimentConfig::from_toml(&MINIMAL.replace(from, to))
+                .unwrap_err()
+                .to_string();
+            assert!(e.contains(field), "{to}: {e}");
+        }
+        let e = ExperimentConfig::from_toml("name = 3").unwrap_err().to_string();
+        assert!(e.contains("malformed"), "{e}");
+    }
+}

@@ -1,0 +1,155 @@
+//! Figures of merit of a run (what `metrics.json` holds).
+
+use mocomp_core::percentile_sorted;
+use serde::{Deserialize, Serialize};
+
+/// Metrics of one run. Errors are the tip-to-ILM distance minus its value
+/// at the start (hold runs) or at the start of the injection (injections).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Metrics {
+    pub preset: String,
+    pub controller: String,
+    pub segmenter: String,
+    pub seed: u64,
+    pub simulated_s: f64,
+    pub max_abs_error_um: f64,
+    pub rms_error_um: f64,
+    /// Mean error over the last 10 s (hold runs) or the last 2 s of each
+    /// injection, averaged over trials.
+    pub drift_um: f64,
+    /// Delay of the needle's motion behind the retina's (cross-correlation
+    /// peak; positive = the needle lags).
+    pub phase_lag_s: f64,
+    /// Regression gain of needle motion on retina motion at that lag (1 =
+    /// full amplitude; the paper's 1.0x run at 25 um falls short).
+    pub tracking_gain: f64,
+    /// Periods between processed B5-scans (velocity updates).
+    pub scan_period_mean_s: f64,
+    pub scan_period_p95_s: f64,
+    pub scan_period_max_s: f64,
+    pub scans: usize,
+    /// Scans without any ILM point.
+    pub scans_without_ilm: usize,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub injections: Option<usize>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub successes: Option<usize>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub vitreous_injections: Option<usize>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub rpe_violations: Option<usize>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub insertion_failures: Option<usize>,
+}
+
+/// Max |e| and RMS of e.
+pub fn max_and_rms(errors: &[f64]) -> (f64, f64) {
+    if errors.is_empty() {
+        return (0.0, 0.0);
+    }
+    let max = errors.iter().fold(0.0f64, |m, e| m.max(e.abs()));
+    let rms = (errors.iter().map(|e| e * e).sum::<f64>() / errors.len() as f64).sqrt();
+    (max, rms)
+}
+
+/// Mean, p95 and max of the successive differences of `times`.
+pub fn period_stats(times: &[f64]) -> (f64, f64, f64) {
+    let mut d: Vec<f64> = times.windows(2).map(|w| w[1] - w[0]).collect();
+    if d.is_empty() {
+        return (0.0, 0.0, 0.0);
+    }
+    d.sort_by(|a, b| a.total_cmp(b));
+    let mean = d.iter().sum::<f64>() / d.len() as f64;
+    (
+        mean,
+        percentile_sorted(&d, 95.0).unwrap_or(0.0),
+        *d.last().unwrap_or(&0.0),
+    )
+}
+
+fn detrend(v: &[f64]) -> Vec<f64> {
+    let n = v.len() as f64;
+    let tm = (n - 1.0) / 2.0;
+    let vm = v.iter().sum::<f64>() / n;
+    let (mut sxy, mut sxx) = (0.0, 0.0);
+    for (i, &y) in v.iter().enumerate() {
+        let dx = i as f64 - tm;
+        sxy += dx * (y - vm);
+        sxx += dx * dx;
+    }
+    let b = if sxx > 0.0 { sxy / sxx } else { 0.0 };
+    v.iter()
+        .enumerate()
+        .map(|(i, &y)| y - vm - b * (i as f64 - tm))
+        .collect()
+}
+
+/// Lag (s) of `follower` behind `leader`, both sampled every `dt_s`, by the
+/// peak of their cross-correlation within +-`max_lag_s` (parabolic
+/// refinement), and the regression gain at that lag. Linear trends (drift)
+/// are removed first.
+pub fn lag_and_gain(leader: &[f64], follower: &[f64], dt_s: f64, max_lag_s: f64) -> (f64, f64) {
+    let n = leader.len().min(follower.len());
+    if n < 10 {
+        return (0.0, 0.0);
+    }
+    let a = detrend(&leader[..n]);
+    let b = detrend(&follower[..n]);
+    let energy: f64 = a.iter().map(|x| x * x).sum();
+    if energy <= 1e-12 {
+        return (0.0, 0.0);
+    }
+    let kmax = ((max_lag_s / dt_s) as isize).min(n as isize / 2);
+    let corr = |k: isize| -> f64 {
+        // follower(t + k) against leader(t)
+        let mut s = 0.0;
+        let mut cnt = 0usize;
+        for i in 0..n as isize {
+            let j = i + k;
+            if j >= 0 && j < n as isize {
+                s += a[i as usize] * b[j as usize];
+                cnt += 1;
+            }
+        }
+        s / cnt.max(1) as f64
+    };
+    let cs: Vec<f64> = (-kmax..=kmax).map(corr).collect();
+    let (imax, &cmax) = cs
+        .iter()
+        .enumerate()
+        .max_by(|x, y| x.1.total_cmp(y.1))
+        .unwrap_or((0, &0.0));
+    let mut off = 0.0;
+    if imax > 0 && imax + 1 < cs.len() {
+        let (l, c, r) = (cs[imax - 1], cs[imax], cs[imax + 1]);
+        let den = l - 2.0 * c + r;
+        if den.abs() > 1e-15 {
+            off = (0.5 * (l - r) / den).clamp(-0.5, 0.5);
+        }
+    }
+    let lag = (imax as f64 - kmax as f64 + off) * dt_s;
+    let gain = cmax / (energy / n as f64);
+    (lag, gain)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    #[test]
+    fn lag_of_a_delayed_sine_with_drift() {
+        let dt = 0.01;
+        let lead: Vec<f64> = (0..6000).map(|i| (i as f64 * dt * 1.2566).sin()).collect();
+        let foll: Vec<f64> = (0..6000)
+            .map(|i| 0.8 * ((i as f64 * dt - 0.137) * 1.2566).sin() + 0.001 * i as f64)
+            .collect();
+        let (lag, gain) = lag_and_gain(&lead, &foll, dt, 1.0);
+        assert!((lag - 0.137).abs() < 0.005, "{lag}");
+        assert!((gain - 0.8).abs() < 0.03, "{gain}");
+    }
+    #[test]
+    fn stats() {
+        assert_eq!(max_and_rms(&[3.0, -4.0]), (4.0, (12.5f64).sqrt()));
+        let (m, p, x) = period_stats(&[0.0, 0.1, 0.2, 0.5]);
+        assert!((m - 0.5 / 3.0).abs() < 1e-12 && x == 0.3 && p > 0.1);
+    }
+}

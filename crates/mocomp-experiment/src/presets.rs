@@ -1,0 +1,38 @@
+//! Built-in experiments (TOML files in `presets/`).
+
+use crate::{ExperimentConfig, ExperimentError};
+
+/// (name, TOML text) of every preset.
+pub const PRESETS: &[(&str, &str)] = &[
+    ("paper-fig4a", include_str!("../presets/paper-fig4a.toml")),
+    ("paper-fig4b", include_str!("../presets/paper-fig4b.toml")),
+    ("paper-fig4c", include_str!("../presets/paper-fig4c.toml")),
+    ("paper-fig4d", include_str!("../presets/paper-fig4d.toml")),
+    ("paper-injection", include_str!("../presets/paper-injection.toml")),
+    ("physio-supine", include_str!("../presets/physio-supine.toml")),
+    ("physio-seated", include_str!("../presets/physio-seated.toml")),
+];
+
+/// The parsed preset `name`.
+pub fn preset(name: &str) -> Result<ExperimentConfig, ExperimentError> {
+    let text = PRESETS
+        .iter()
+        .find(|(n, _)| *n == name)
+        .map(|(_, t)| *t)
+        .ok_or_else(|| ExperimentError::UnknownPreset(name.to_string()))?;
+    ExperimentConfig::from_toml(text)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    #[test]
+    fn every_preset_parses_and_is_named_after_itself() {
+        for (name, _) in PRESETS {
+            let c = preset(name).unwrap();
+            assert_eq!(&c.name, name);
+            assert!(!c.description.is_empty());
+        }
+        assert!(matches!(preset("nope"), Err(ExperimentError::UnknownPreset(_))));
+    }
+}

@@ -1,0 +1,453 @@
+//! The closed loop in the twin: a discrete-time simulation at the twin's
+//! physics step, with B5-scans processed through a FIFO pipeline stage whose
+//! latency comes from the twin's timing model (never from the wall clock, so
+//! runs are bit-reproducible).
+
+use crate::config::{ControllerConfig, ExperimentConfig, SegmenterConfig, TaskConfig};
+use crate::metrics::{lag_and_gain, max_and_rms, period_stats, Metrics};
+use crate::ExperimentError;
+use mocomp_control::{
+    Controller, InsertionController, InsertionParams, InsertionState, PaperController, PaperParams,
+};
+use mocomp_core::{B5Scan, LabelMap, Rng, ScanSource, TipRobot, TipVelocity};
+use mocomp_perception::{
+    ClassicalSegmenter, OracleSegmenter, ScanMeasurement, Segmenter, SurfaceAnalyzer, Surfaces,
+};
+use mocomp_twin::{Motion, Twin};
+use std::collections::VecDeque;
+
+/// What the robot is doing.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Phase {
+    /// Holding the distance (experiment 1).
+    Hold,
+    /// Inserting towards the target depth.
+    Insert,
+    /// Compensating while the pump injects.
+    Inject,
+    /// After the injection.
+    Done,
+}
+
+impl Phase {
+    /// Name used in CSV files.
+    pub fn as_str(&self) -> &'static str {
+        match self {
+            Phase::Hold => "hold",
+            Phase::Insert => "insert",
+            Phase::Inject => "inject",
+            Phase::Done => "done",
+        }
+    }
+}
+
+/// One row of the time series (ground truth from the twin).
+#[derive(Debug, Clone, PartialEq)]
+pub struct Sample {
+    pub trial: usize,
+    pub t_s: f64,
+    pub phase: Phase,
+    pub stage_z_um: f64,
+    /// ILM depth under the tip (lab frame, downward).
+    pub retina_z_um: f64,
+    pub needle_tip_z_um: f64,
+    /// Tip-to-ILM distance (positive: tip above the ILM).
+    pub distance_um: f64,
+    /// Distance minus its reference value (start of run / of injection).
+    pub distance_error_um: f64,
+    /// Relative depth of the tip (0 ILM, 1 RPE).
+    pub relative_depth: f64,
+    /// The Z command in force (mm/s, downward positive).
+    pub command_mm_per_s: f64,
+    /// Sequence number of a scan whose command was issued in this interval.
+    pub scan_seq: Option<u64>,
+    /// Its measured median ILM depth (um).
+    pub ilm_measured_um: Option<f64>,
+}
+
+/// One processed B5-scan.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ScanEvent {
+    pub trial: usize,
+    pub phase: Phase,
+    pub m: ScanMeasurement,
+    pub t_start_s: f64,
+    pub t_end_s: f64,
+    pub t_processed_s: f64,
+    pub command: TipVelocity,
+}
+
+/// Outcome of one injection trial.
+#[derive(Debug, Clone, PartialEq)]
+pub struct TrialOutcome {
+    pub trial: usize,
+    pub inserted: bool,
+    pub insertion_time_s: f64,
+    pub success: bool,
+    pub vitreous: bool,
+    pub rpe_violation: bool,
+    pub min_relative_depth: f64,
+    pub max_relative_depth: f64,
+}
+
+/// Everything a run produced.
+#[derive(Debug, Clone)]
+pub struct RunResult {
+    pub samples: Vec<Sample>,
+    pub scans: Vec<ScanEvent>,
+    pub trials: Vec<TrialOutcome>,
+    pub metrics: Metrics,
+}
+
+fn make_segmenter(cfg: &SegmenterConfig, seed: u64) -> Box<dyn Segmenter> {
+    match cfg {
+        SegmenterConfig::Classical => Box::new(ClassicalSegmenter::default()),
+        SegmenterConfig::Oracle { error_rate } => Box::new(OracleSegmenter::new(*error_rate, seed)),
+    }
+}
+
+fn make_controller(cfg: &ControllerConfig, motion: &Motion, duration_s: f64) -> Result<Box<dyn Controller>, ExperimentError> {
+    match cfg {
+        ControllerConfig::Paper {
+            speed_factor,
+            speed_mm_per_s,
+            threshold_um,
+        } => {
+            let base = match speed_mm_per_s {
+                Some(v) => v * 1000.0,
+                None => motion.mean_abs_velocity_um_per_s(duration_s),
+            };
+            let c = PaperController::new(PaperParams {
+                speed_um_per_s: speed_factor * base,
+                threshold_um: *threshold_um,
+            })
+            .map_err(|e| ExperimentError::Config(e.to_string()))?;
+            Ok(Box::new(c))
+        }
+    }
+}
+
+/// Name of the segmenter a config selects.
+pub fn segmenter_name(cfg: &SegmenterConfig) -> &'static str {
+    match cfg {
+        SegmenterConfig::Classical => "classical",
+        SegmenterConfig::Oracle { .. } => "oracle",
+    }
+}
+
+/// Runs an experiment. `progress` receives the completed fraction.
+pub fn run(cfg: &ExperimentConfig, progress: &mut dyn FnMut(f64)) -> Result<RunResult, ExperimentError> {
+    cfg.validate()?;
+    let (n_trials, trial_len_s) = match &cfg.task {
+        TaskConfig::HoldDistance { .. } => (1, cfg.duration_s),
+        TaskConfig::Injection {
+            trials,
+            volume_ml,
+            rate_ml_per_min,
+            insertion_timeout_s,
+            ..
+        } => (*trials, insertion_timeout_s + 60.0 * volume_ml / rate_ml_per_min + 1.0),
+    };
+    let mut out = RunResult {
+        samples: Vec::new(),
+        scans: Vec::new(),
+        trials: Vec::new(),
+        metrics: empty_metrics(cfg),
+    };
+    let mut errors: Vec<f64> = Vec::new();
+    let mut drifts: Vec<f64> = Vec::new();
+    let mut lags: Vec<(f64, f64)> = Vec::new();
+    let mut periods: Vec<f64> = Vec::new();
+    let mut periods_p95: Vec<f64> = Vec::new();
+    let mut period_max = 0.0f64;
+    for trial in 0..n_trials {
+        let seed = if n_trials == 1 {
+            cfg.seed
+        } else {
+            Rng::derive(cfg.seed, &format!("trial{trial}")).next_u64()
+        };
+        let first_sample = out.samples.len();
+        let first_scan = out.scans.len();
+        let res = run_trial(cfg, trial, seed, trial_len_s, &mut out, &mut |f| {
+            progress((trial as f64 + f) / n_trials as f64)
+        })?;
+        // Errors of this trial.
+        let samples = &out.samples[first_sample..];
+        let window: Vec<&Sample> = match cfg.task {
+            TaskConfig::HoldDistance { .. } => samples.iter().collect(),
+            TaskConfig::Injection { .. } => samples.iter().filter(|s| s.phase == Phase::Inject).collect(),
+        };
+        errors.extend(window.iter().map(|s| s.distance_error_um));
+        if let Some(last) = window.last() {
+            let tail_s = if matches!(cfg.task, TaskConfig::HoldDistance { .. }) { 10.0 } else { 2.0 };
+            let tail: Vec<f64> = window
+                .iter()
+                .filter(|s| s.t_s >= last.t_s - tail_s)
+                .map(|s| s.distance_error_um)
+                .collect();
+            drifts.push(tail.iter().sum::<f64>() / tail.len().max(1) as f64);
+            let lead: Vec<f64> = window.iter().map(|s| s.retina_z_um).collect();
+            let foll: Vec<f64> = window.iter().map(|s| s.needle_tip_z_um).collect();
+            if window.len() > 100 {
+                lags.push(lag_and_gain(&lead, &foll, cfg.output.sample_period_s, 1.0));
+            }
+        }
+        let times: Vec<f64> = out.scans[first_scan..].iter().map(|s| s.t_processed_s).collect();
+        let (pm, pp, px) = period_stats(&times);
+        periods.push(pm);
+        periods_p95.push(pp);
+        period_max = period_max.max(px);
+        if let Some(r) = res {
+            out.trials.push(r);
+        }
+    }
+    let mean = |v: &[f64]| if v.is_empty() { 0.0 } else { v.iter().sum::<f64>() / v.len() as f64 };
+    let (max_abs, rms) = max_and_rms(&errors);
+    let m = &mut out.metrics;
+    m.max_abs_error_um = round6(max_abs);
+    m.rms_error_um = round6(rms);
+    m.drift_um = round6(mean(&drifts));
+    m.phase_lag_s = round6(mean(&lags.iter().map(|l| l.0).collect::<Vec<_>>()));
+    m.tracking_gain = round6(mean(&lags.iter().map(|l| l.1).collect::<Vec<_>>()));
+    m.scan_period_mean_s = round6(mean(&periods));
+    m.scan_period_p95_s = round6(mean(&periods_p95));
+    m.scan_period_max_s = round6(period_max);
+    m.scans = out.scans.len();
+    m.scans_without_ilm = out.scans.iter().filter(|s| s.m.ilm_median_um.is_none()).count();
+    m.simulated_s = round6(out.samples.last().map_or(0.0, |_| {
+        out.samples.len() as f64 * cfg.output.sample_period_s
+    }));
+    if let TaskConfig::Injection { .. } = cfg.task {
+        let t = &out.trials;
+        m.injections = Some(t.len());
+        m.successes = Some(t.iter().filter(|r| r.success).count());
+        m.vitreous_injections = Some(t.iter().filter(|r| r.vitreous).count());
+        m.rpe_violations = Some(t.iter().filter(|r| r.rpe_violation).count());
+        m.insertion_failures = Some(t.iter().filter(|r| !r.inserted).count());
+    }
+    progress(1.0);
+    Ok(out)
+}
+
+/// Rounds to 6 decimals so that JSON stays short and stable.
+fn round6(v: f64) -> f64 {
+    (v * 1e6).round() / 1e6
+}
+
+fn empty_metrics(cfg: &ExperimentConfig) -> Metrics {
+    Metrics {
+        preset: cfg.name.clone(),
+        controller: cfg.controller.kind_name().into(),
+        segmenter: segmenter_name(&cfg.segmenter).into(),
+        seed: cfg.seed,
+        simulated_s: 0.0,
+        max_abs_error_um: 0.0,
+        rms_error_um: 0.0,
+        drift_um: 0.0,
+        phase_lag_s: 0.0,
+        tracking_gain: 0.0,
+        scan_period_mean_s: 0.0,
+        scan_period_p95_s: 0.0,
+        scan_period_max_s: 0.0,
+        scans: 0,
+        scans_without_ilm: 0,
+        injections: None,
+        successes: None,
+        vitreous_injections: None,
+        rpe_violations: None,
+        insertion_failures: None,
+    }
+}
+
+/// One trial: a fresh eye, needle and robot.
+fn run_trial(
+    cfg: &ExperimentConfig,
+    trial: usize,
+    seed: u64,
+    max_len_s: f64,
+    out: &mut RunResult,
+    progress: &mut dyn FnMut(f64),
+) -> Result<Option<TrialOutcome>, ExperimentError> {
+    let motion = Motion::new(&cfg.motion, seed, max_len_s + 1.0).map_err(|e| ExperimentError::Config(e.to_string()))?;
+    let mut controller = make_controller(&cfg.controller, &motion, cfg.duration_s.max(max_len_s))?;
+    let mut segmenter = make_segmenter(&cfg.segmenter, seed);
+    let mut twin = Twin::new(&cfg.twin, motion, seed, segmenter.needs_pixels())
+        .map_err(|e| ExperimentError::Config(e.to_string()))?;
+    let g = *twin.geometry();
+    let mut rng = Rng::derive(seed, "task");
+    let (lo, hi) = match &cfg.task {
+        TaskConfig::HoldDistance { start_height_um } | TaskConfig::Injection { start_height_um, .. } => {
+            (start_height_um[0], start_height_um[1])
+        }
+    };
+    twin.place_tip_above_ilm(rng.range(lo, hi));
+    let mut insertion = match &cfg.task {
+        TaskConfig::HoldDistance { .. } => None,
+        TaskConfig::Injection {
+            target_depth,
+            vmax_mm_per_s,
+            tolerance,
+            retract_mm_per_s,
+            ..
+        } => Some(
+            InsertionController::new(InsertionParams {
+                target_depth: *target_depth,
+                vmax_mm_per_s: *vmax_mm_per_s,
+                tolerance: *tolerance,
+                retract_mm_per_s: *retract_mm_per_s,
+                axis: twin.tool_axis(),
+            })
+            .map_err(|e| ExperimentError::Config(e.to_string()))?,
+        ),
+    };
+    let inject_len_s = match &cfg.task {
+        TaskConfig::Injection {
+            volume_ml,
+            rate_ml_per_min,
+            ..
+        } => 60.0 * volume_ml / rate_ml_per_min,
+        _ => 0.0,
+    };
+    let timeout_s = match &cfg.task {
+        TaskConfig::Injection { insertion_timeout_s, .. } => *insertion_timeout_s,
+        _ => f64::INFINITY,
+    };
+    let mut phase = if insertion.is_some() { Phase::Insert } else { Phase::Hold };
+    let mut scan = B5Scan::allocate(&g, true);
+    let mut labels: Vec<LabelMap> = (0..g.n_bscans).map(|_| LabelMap::zeros(g.a_scans, g.rows)).collect();
+    let mut surfaces = Surfaces::new(g.n_bscans, g.a_scans);
+    let mut analyzer = SurfaceAnalyzer::new(&g, seed);
+    let mut pending: VecDeque<(f64, ScanMeasurement, f64, f64)> = VecDeque::with_capacity(16);
+    let mut pipeline_free_s = 0.0f64;
+    let mut command = TipVelocity::ZERO;
+    let dt = mocomp_twin::DT_S;
+    let sample_every = ((cfg.output.sample_period_s / dt).round() as usize).max(1);
+    let n_steps = (max_len_s / dt).round() as usize;
+    let mut ref_distance = twin.truth().distance_um();
+    let mut pending_event: Option<(u64, Option<f64>)> = None;
+    let mut t_inject_start = f64::NAN;
+    let mut outcome = TrialOutcome {
+        trial,
+        inserted: false,
+        insertion_time_s: f64::NAN,
+        success: false,
+        vitreous: false,
+        rpe_violation: false,
+        min_relative_depth: f64::INFINITY,
+        max_relative_depth: f64::NEG_INFINITY,
+    };
+    let progress_every = (n_steps / 200).max(1);
+    for k in 0..=n_steps {
+        let t = k as f64 * dt;
+        if k > 0 {
+            twin.advance_to(t);
+        }
+        // A completed B5-scan enters the pipeline.
+        if twin
+            .poll_scan(t, &mut scan)
+            .map_err(|e| ExperimentError::Runtime(e.to_string()))?
+        {
+            segmenter
+                .segment(&scan, &mut labels)
+                .map_err(|e| ExperimentError::Runtime(e.to_string()))?;
+            surfaces.extract(&labels);
+            let m = analyzer.analyze(&surfaces, scan.seq, scan.t_mid_s());
+            let done = pipeline_free_s.max(t) + twin.draw_processing_s();
+            pipeline_free_s = done;
+            pending.push_back((done, m, scan.t_start_s, scan.t_end_s));
+        }
+        // Processed scans reach the controller in order.
+        while pending.front().is_some_and(|p| p.0 <= t) {
+            let Some((done, m, t0, t1)) = pending.pop_front() else { break };
+            let robot = twin.measured(t);
+            let v = match phase {
+                Phase::Hold => controller.on_scan(t, &m, robot),
+                Phase::Insert => {
+                    let ins = insertion.as_mut().expect("insertion controller in Insert phase");
+                    let v = ins.on_scan(&m);
+                    if ins.state() == InsertionState::Reached {
+                        phase = Phase::Inject;
+                        outcome.inserted = true;
+                        outcome.insertion_time_s = t;
+                        t_inject_start = t;
+                        ref_distance = twin.truth().distance_um();
+                        controller.reset();
+                        // This scan becomes the controller's first reference.
+                        let _ = controller.on_scan(t, &m, robot);
+                    }
+                    v
+                }
+                Phase::Inject => controller.on_scan(t, &m, robot),
+                Phase::Done => TipVelocity::ZERO,
+            };
+            command = if v.is_finite() { v } else { TipVelocity::ZERO };
+            twin.command(t, command)
+                .map_err(|e| ExperimentError::Runtime(e.to_string()))?;
+            pending_event = Some((m.seq, m.ilm_median_um));
+            out.scans.push(ScanEvent {
+                trial,
+                phase,
+                m,
+                t_start_s: t0,
+                t_end_s: t1,
+                t_processed_s: done,
+                command,
+            });
+        }
+        let truth = twin.truth();
+        if phase == Phase::Insert && t > timeout_s {
+            phase = Phase::Done;
+            twin.command(t, TipVelocity::ZERO).ok();
+            command = TipVelocity::ZERO;
+        }
+        if phase == Phase::Inject {
+            let d = truth.relative_depth();
+            outcome.min_relative_depth = outcome.min_relative_depth.min(d);
+            outcome.max_relative_depth = outcome.max_relative_depth.max(d);
+            if d < 0.0 {
+                outcome.vitreous = true;
+            }
+            if d > 1.0 {
+                outcome.rpe_violation = true;
+            }
+            if t >= t_inject_start + inject_len_s {
+                phase = Phase::Done;
+                twin.command(t, TipVelocity::ZERO).ok();
+                command = TipVelocity::ZERO;
+            }
+        }
+        if k % sample_every == 0 {
+            let (seq, ilm) = pending_event.take().map_or((None, None), |(s, i)| (Some(s), i));
+            let distance = truth.distance_um();
+            out.samples.push(Sample {
+                trial,
+                t_s: t,
+                phase,
+                stage_z_um: truth.stage_z_um,
+                retina_z_um: truth.ilm_under_tip_um,
+                needle_tip_z_um: truth.tip_z_um,
+                distance_um: distance,
+                distance_error_um: distance - ref_distance,
+                relative_depth: truth.relative_depth(),
+                command_mm_per_s: command.vz_mm_per_s,
+                scan_seq: seq,
+                ilm_measured_um: ilm,
+            });
+        }
+        if k % progress_every == 0 {
+            progress(k as f64 / n_steps as f64);
+        }
+        if insertion.is_some() && phase == Phase::Done && t > t_inject_start + inject_len_s + 0.5 {
+            break;
+        }
+        if phase == Phase::Done && !outcome.inserted {
+            break;
+        }
+    }
+    if insertion.is_some() {
+        outcome.success = outcome.inserted && !outcome.vitreous && !outcome.rpe_violation;
+        Ok(Some(outcome))
+    } else {
+        Ok(None)
+    }
+}
