@@ -55,7 +55,8 @@ impl Default for ClassicalParams {
 #[derive(Debug, Clone, Default)]
 struct Scratch {
     lat: Vec<u16>,
-    s: Vec<f32>,
+    s: Vec<u16>,
+    pre: Vec<u32>,
     ilm: Vec<f32>,
     rpe: Vec<f32>,
     needle: Vec<f32>,
@@ -130,7 +131,8 @@ impl Segmenter for ClassicalSegmenter {
 fn segment_one(p: &ClassicalParams, img: &BScan, sc: &mut Scratch, out: &mut LabelMap) {
     let (cols, rows) = (img.a_scans(), img.rows());
     sc.lat.resize(rows, 0);
-    sc.s.resize(rows, 0.0);
+    sc.s.resize(rows, 0);
+    sc.pre.resize(rows + 1, 0);
     for v in [&mut sc.ilm, &mut sc.rpe, &mut sc.needle] {
         v.clear();
         v.resize(cols, f32::NAN);
@@ -175,6 +177,7 @@ fn segment_one(p: &ClassicalParams, img: &BScan, sc: &mut Scratch, out: &mut Lab
             *l += v as u16;
         }
     }
+    let rows_u = rows;
     for c in 0..cols {
         if c > 0 {
             let (add, sub) = (colv(c as isize + 2), colv(c as isize - 3));
@@ -182,61 +185,83 @@ fn segment_one(p: &ClassicalParams, img: &BScan, sc: &mut Scratch, out: &mut Lab
                 *l = *l + a as u16 - s as u16;
             }
         }
-        // Axial 5-row box on the lateral sums -> mean of 25 pixels.
-        let lat = &sc.lat;
-        let s = &mut sc.s;
-        let mut acc: u32 = lat[0] as u32 * 3 + lat[1] as u32 + lat[2] as u32;
-        for r in 0..rows {
-            s[r] = acc as f32 * (1.0 / 25.0);
-            let add = lat[(r + 3).min(rows - 1)] as u32;
-            let sub = lat[r.saturating_sub(2)] as u32;
-            acc = acc + add - sub;
+        // Axial 5-row box on the lateral sums: S = sum of 25 pixels (u16),
+        // written as shifted adds so that it vectorises.
+        {
+            let lat = &sc.lat;
+            let s = &mut sc.s;
+            let n = rows_u;
+            let taps = lat[0..n - 4]
+                .iter()
+                .zip(&lat[1..n - 3])
+                .zip(&lat[2..n - 2])
+                .zip(&lat[3..n - 1])
+                .zip(&lat[4..n]);
+            for (o, ((((a, b), c), d), e)) in s[2..n - 2].iter_mut().zip(taps) {
+                *o = a + b + c + d + e;
+            }
+            s[0] = 3 * lat[0] + lat[1] + lat[2];
+            s[1] = 2 * lat[0] + lat[1] + lat[2] + lat[3];
+            s[rows_u - 2] = lat[rows_u - 4] + lat[rows_u - 3] + 2 * lat[rows_u - 2] + lat[rows_u - 1];
+            s[rows_u - 1] = lat[rows_u - 3] + lat[rows_u - 2] + 3 * lat[rows_u - 1];
         }
         let raw = img.a_scan(c);
+        // Prefix sums of the raw A-scan for O(1) window means.
+        {
+            let pre = &mut sc.pre;
+            let mut acc = 0u32;
+            pre[0] = 0;
+            for (k, &v) in raw.iter().enumerate() {
+                acc += v as u32;
+                pre[k + 1] = acc;
+            }
+        }
+        let pre = &sc.pre;
+        let wsum = |a: usize, b: usize| pre[b] - pre[a];
         // Needle: bright 3-row run followed by shadow.
         let mut needle_r = rows;
-        let lvl3 = 3.0 * p.needle_level;
+        let lvl3 = (3.0 * p.needle_level) as u32;
+        let lvl1 = p.needle_level.clamp(0.0, 255.0) as u8;
+        let dark = ((floor + p.shadow_margin) * 32.0) as u32;
         let mut r = 1;
         while r + 45 < rows {
-            let a3 = raw[r - 1] as f32 + raw[r] as f32 + raw[r + 1] as f32;
-            if a3 >= lvl3 {
-                let sh: u32 = raw[r + 8..r + 40].iter().map(|&v| v as u32).sum();
-                if (sh as f32 / 32.0) < floor + p.shadow_margin {
-                    let lo = raw[r.saturating_sub(8)..r.saturating_sub(3).max(1)]
-                        .iter()
-                        .map(|&v| v as f32)
-                        .sum::<f32>()
-                        / 5.0;
-                    let pk = raw[r..r + 3].iter().copied().max().unwrap_or(255) as f32;
-                    let half = 0.5 * (lo + pk);
-                    let mut k = r.saturating_sub(4).max(1);
-                    while k < r + 2 && (raw[k] as f32) < half {
-                        k += 1;
-                    }
-                    let (a, b) = (raw[k - 1] as f32, raw[k] as f32);
-                    let f = k as f32 - 1.0 + ((half - a) / (b - a).max(1.0)).clamp(0.0, 1.0);
-                    sc.needle[c] = f;
-                    needle_r = k.saturating_sub(1);
-                    break;
-                }
-                r += 4;
-            } else {
-                r += 1;
+            // Fast skip to the next pixel bright enough to start a run.
+            match first_at_least_u8(&raw[r..rows - 45], lvl1) {
+                Some(k) => r += k,
+                None => break,
             }
+            let a3 = wsum(r.saturating_sub(1), r + 2);
+            if a3 >= lvl3 && wsum(r + 8, r + 40) < dark {
+                let lo = wsum(r.saturating_sub(8), r.saturating_sub(3).max(1)) as f32 / 5.0;
+                let pk = raw[r..r + 3].iter().copied().max().unwrap_or(255) as f32;
+                let half = 0.5 * (lo + pk);
+                let mut k = r.saturating_sub(4).max(1);
+                while k < r + 2 && (raw[k] as f32) < half {
+                    k += 1;
+                }
+                let (a, b) = (raw[k - 1] as f32, raw[k] as f32);
+                let f = k as f32 - 1.0 + ((half - a) / (b - a).max(1.0)).clamp(0.0, 1.0);
+                sc.needle[c] = f;
+                needle_r = k.saturating_sub(1);
+                break;
+            }
+            r += 1;
         }
         // ILM: first persistent rise, above the needle.
         let s = &sc.s;
-        let thr = floor + rise;
+        let thr = ((floor + rise) * 25.0) as u16;
         let limit = needle_r.min(rows - 12);
         let mut ilm_f = f32::NAN;
         let mut r = 2;
         while r < limit {
-            if s[r] > thr {
-                let m: f32 = s[r..r + 8].iter().sum::<f32>() / 8.0;
-                if m > thr {
-                    ilm_f = half_max_up(s, r, 10, 8);
-                    break;
-                }
+            match first_at_least_u16(&s[r..limit], thr.saturating_add(1)) {
+                Some(k) => r += k,
+                None => break,
+            }
+            let m: u32 = s[r..r + 8].iter().map(|&v| v as u32).sum();
+            if m > 8 * thr as u32 {
+                ilm_f = half_max_up(s, r, 10, 8);
+                break;
             }
             r += 1;
         }
@@ -251,34 +276,31 @@ fn segment_one(p: &ClassicalParams, img: &BScan, sc: &mut Scratch, out: &mut Lab
         if w0 + 8 >= w1 {
             continue;
         }
-        let mut best = (f32::MIN, w0);
-        let mut band: f32 = s[w0..w0 + 5].iter().sum();
+        let mut best = (0u32, w0);
+        let mut band: u32 = s[w0..w0 + 5].iter().map(|&v| v as u32).sum();
         for r in w0..w1 {
             if band > best.0 {
                 best = (band, r);
             }
-            band += s[r + 5] - s[r];
+            band = band + s[r + 5] as u32 - s[r] as u32;
         }
         let pk_r = best.1 + 2;
         // Top edge: half-way between the dark band above and the peak.
         let lo_start = pk_r.saturating_sub(22).max(w0.saturating_sub(10));
-        let lo = s[lo_start..pk_r].iter().copied().fold(f32::MAX, f32::min);
-        let pk = s[pk_r.saturating_sub(2)..(pk_r + 4).min(rows)]
-            .iter()
-            .copied()
-            .fold(f32::MIN, f32::max);
-        if pk - lo < 0.5 * rise {
+        let lo = s[lo_start..pk_r].iter().copied().min().unwrap_or(0) as f32;
+        let pk = s[pk_r.saturating_sub(2)..(pk_r + 4).min(rows)].iter().copied().max().unwrap_or(0) as f32;
+        if pk - lo < 0.5 * rise * 25.0 {
             continue;
         }
         let half = 0.5 * (lo + pk);
         let mut k = pk_r;
-        while k > lo_start && s[k - 1] >= half {
+        while k > lo_start && s[k - 1] as f32 >= half {
             k -= 1;
         }
         if k == 0 {
             continue;
         }
-        let (a, b) = (s[k - 1], s[k]);
+        let (a, b) = (s[k - 1] as f32, s[k] as f32);
         sc.rpe[c] = k as f32 - 1.0 + ((half - a) / (b - a).max(1e-3)).clamp(0.0, 1.0);
     }
     lateral_outliers(&mut sc.ilm, &mut sc.med, p.median_window, p.outlier_rows);
@@ -288,18 +310,18 @@ fn segment_one(p: &ClassicalParams, img: &BScan, sc: &mut Scratch, out: &mut Lab
 
 /// Sub-row position of the rising edge near `r`: the half-maximum crossing
 /// between the level `above` rows up and the peak within `below` rows down.
-fn half_max_up(s: &[f32], r: usize, above: usize, below: usize) -> f32 {
+fn half_max_up(s: &[u16], r: usize, above: usize, below: usize) -> f32 {
     let rows = s.len();
     let b0 = r.saturating_sub(above);
     let b1 = r.saturating_sub(3).max(b0 + 1);
-    let bg = s[b0..b1].iter().sum::<f32>() / (b1 - b0) as f32;
-    let pk = s[r..(r + below).min(rows)].iter().copied().fold(f32::MIN, f32::max);
+    let bg = s[b0..b1].iter().map(|&v| v as f32).sum::<f32>() / (b1 - b0) as f32;
+    let pk = s[r..(r + below).min(rows)].iter().copied().max().unwrap_or(0) as f32;
     let half = 0.5 * (bg + pk);
     let mut k = r.saturating_sub(5).max(1);
-    while k < rows - 1 && s[k] < half {
+    while k < rows - 1 && (s[k] as f32) < half {
         k += 1;
     }
-    let (a, b) = (s[k - 1], s[k]);
+    let (a, b) = (s[k - 1] as f32, s[k] as f32);
     k as f32 - 1.0 + ((half - a) / (b - a).max(1e-3)).clamp(0.0, 1.0)
 }
 
@@ -351,4 +373,28 @@ fn write_labels(p: &ClassicalParams, sc: &Scratch, out: &mut LabelMap) {
             col[nr..(nr + p.band_rows).min(rows)].fill(Label::Needle as u8);
         }
     }
+}
+
+/// Index of the first value `>= t`, scanning 32 at a time (vectorises).
+fn first_at_least_u8(v: &[u8], t: u8) -> Option<usize> {
+    let mut base = 0;
+    for ch in v.chunks(32) {
+        if ch.iter().fold(false, |acc, &x| acc | (x >= t)) {
+            return ch.iter().position(|&x| x >= t).map(|p| base + p);
+        }
+        base += ch.len();
+    }
+    None
+}
+
+/// Index of the first value `>= t`, scanning 16 at a time (vectorises).
+fn first_at_least_u16(v: &[u16], t: u16) -> Option<usize> {
+    let mut base = 0;
+    for ch in v.chunks(16) {
+        if ch.iter().fold(false, |acc, &x| acc | (x >= t)) {
+            return ch.iter().position(|&x| x >= t).map(|p| base + p);
+        }
+        base += ch.len();
+    }
+    None
 }

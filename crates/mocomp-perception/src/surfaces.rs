@@ -40,22 +40,14 @@ impl Surfaces {
         }
         for (b, lab) in labels.iter().enumerate() {
             for c in 0..lab.a_scans() {
-                let (mut n, mut i, mut r) = (-1i16, -1i16, -1i16);
-                for (row, &v) in lab.a_scan(c).iter().enumerate() {
-                    match v {
-                        1 if n < 0 => n = row as i16,
-                        2 if i < 0 => i = row as i16,
-                        3 if r < 0 => {
-                            r = row as i16;
-                            break; // the RPE is the deepest class
-                        }
-                        _ => {}
-                    }
-                }
+                let col = lab.a_scan(c);
+                // One vectorisable search per class; most A-scans hold each
+                // class once, as a run.
+                let first = |v: u8| memchr::memchr(v, col).map_or(-1, |p| p as i16);
                 let k = b * self.a_scans + c;
-                self.needle[k] = n;
-                self.ilm[k] = i;
-                self.rpe[k] = r;
+                self.needle[k] = first(1);
+                self.ilm[k] = first(2);
+                self.rpe[k] = first(3);
             }
         }
     }

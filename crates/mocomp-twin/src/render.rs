@@ -65,6 +65,8 @@ pub struct Renderer {
     lut_scale: f32,
     tile: Vec<i8>,
     tile_rows: usize,
+    /// Noise-floor level of each row (sensitivity roll-off included).
+    floor_row: Vec<i16>,
 }
 
 /// Layer levels above the floor (grey levels), by relative depth: the
@@ -145,8 +147,12 @@ impl Renderer {
             .collect();
         let tile_rows = 2 * g.rows;
         let tile = speckle_tile(TILE_COLS, tile_rows, app.speckle_gain, rng);
+        let floor_row = (0..g.rows)
+            .map(|r| (app.floor - app.rolloff * r as f32 / g.rows as f32).round() as i16)
+            .collect();
         Self {
             g: *g,
+            floor_row,
             app,
             lut,
             lut_scale,
@@ -209,9 +215,9 @@ impl Renderer {
             let vshadow = shadow_per_col[c];
             let tissue_start = ((il + T0 / inv_thick).floor().max(0.0) as usize).min(shadow_from);
             let tissue_end = ((il + T1 / inv_thick).ceil().max(0.0) as usize).min(shadow_from);
-            // Vitreous above the tissue: noise floor only.
-            for r in 0..tissue_start {
-                out[r] = clamp_u8(floor - roll_per_row * r as f32 + sp[r] as f32);
+            // Vitreous above the tissue: noise floor only (integer, vectorises).
+            for ((o, &b), &n) in out[..tissue_start].iter_mut().zip(&self.floor_row[..tissue_start]).zip(&sp[..tissue_start]) {
+                *o = (b + n as i16).clamp(0, 255) as u8;
             }
             for r in tissue_start..tissue_end {
                 let rf = r as f32;
@@ -222,8 +228,12 @@ impl Renderer {
                 let v = self.lut[idx] - att_per_row * depth - roll_per_row * rf - vs;
                 out[r] = clamp_u8(v.max(floor * 0.6) + sp[r] as f32);
             }
-            for r in tissue_end..shadow_from {
-                out[r] = clamp_u8(floor - roll_per_row * r as f32 + sp[r] as f32);
+            for ((o, &b), &n) in out[tissue_end..shadow_from]
+                .iter_mut()
+                .zip(&self.floor_row[tissue_end..shadow_from])
+                .zip(&sp[tissue_end..shadow_from])
+            {
+                *o = (b + n as i16).clamp(0, 255) as u8;
             }
             if shadow_from < rows {
                 let (top, lo, hi) = band.unwrap_or((0.0, rows, rows));
