@@ -1,3 +1,206 @@
-pub fn run(_seeds: u64, _seg: mocomp_experiment::SegmenterConfig, _out: &std::path::Path) -> anyhow::Result<()> {
-    anyhow::bail!("not yet")
+//! `mocomp credibility`: runs the paper's experiments with the paper's
+//! controller over many seeds and writes the paper-vs-twin table.
+//!
+//! The paper's figures are quoted from `../shared/paper/` (abstract and
+//! Results) and `../shared/reference/anchors.md`.
+
+use anyhow::{Context, Result};
+use mocomp_experiment::{presets, ControllerConfig, ExperimentConfig, Metrics, SegmenterConfig};
+use std::fmt::Write as _;
+use std::path::Path;
+use std::sync::Mutex;
+use std::time::Instant;
+
+/// The experiments of the table, in order.
+const EXPERIMENTS: [&str; 5] = [
+    "paper-fig4a",
+    "paper-fig4b",
+    "paper-fig4c",
+    "paper-fig4d",
+    "paper-injection",
+];
+
+/// Mean and sample standard deviation.
+fn mean_sd(v: &[f64]) -> (f64, f64) {
+    let n = v.len() as f64;
+    if v.is_empty() {
+        return (f64::NAN, f64::NAN);
+    }
+    let m = v.iter().sum::<f64>() / n;
+    let var = if v.len() > 1 {
+        v.iter().map(|x| (x - m) * (x - m)).sum::<f64>() / (n - 1.0)
+    } else {
+        0.0
+    };
+    (m, var.sqrt())
+}
+
+fn ms(v: &[f64], digits: usize) -> String {
+    let (m, s) = mean_sd(v);
+    format!("{m:.digits$} ± {s:.digits$}")
+}
+
+fn range(v: &[f64], digits: usize) -> String {
+    let lo = v.iter().copied().fold(f64::INFINITY, f64::min);
+    let hi = v.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+    format!("{lo:.digits$} … {hi:.digits$}")
+}
+
+/// The configs to run: every experiment with seeds 1..=n, paper controller.
+fn configs(seeds: u64, seg: &SegmenterConfig) -> Result<Vec<ExperimentConfig>> {
+    let mut v = Vec::new();
+    for name in EXPERIMENTS {
+        let base = presets::preset(name)?;
+        if !matches!(base.controller, ControllerConfig::Paper { .. }) {
+            anyhow::bail!("preset {name} does not use the paper's controller");
+        }
+        for s in 1..=seeds {
+            let mut c = base.clone();
+            c.seed = s;
+            c.segmenter = seg.clone();
+            v.push(c);
+        }
+    }
+    Ok(v)
+}
+
+/// Runs the command.
+pub fn run(seeds: u64, seg: SegmenterConfig, out: &Path) -> Result<()> {
+    let cfgs = configs(seeds, &seg)?;
+    let n = cfgs.len();
+    let results: Mutex<Vec<Option<Result<Metrics, String>>>> = Mutex::new(vec![None; n]);
+    let done = std::sync::atomic::AtomicUsize::new(0);
+    let pb = crate::progress_bar(false, &format!("{n} runs"));
+    pb.set_length(n as u64);
+    let t0 = Instant::now();
+    // Runs are independent and seeded: the split over threads cannot change
+    // any result.
+    mocomp_core::parallel_for_each(cfgs.iter().enumerate().collect(), 2, |(i, c)| {
+        let r = mocomp_experiment::run(c, &mut |_| {})
+            .map(|r| r.metrics)
+            .map_err(|e| e.to_string());
+        if let Ok(mut g) = results.lock() {
+            g[i] = Some(r);
+        }
+        let k = done.fetch_add(1, std::sync::atomic::Ordering::Relaxed) + 1;
+        pb.set_position(k as u64);
+    });
+    pb.finish_and_clear();
+    let wall = t0.elapsed().as_secs_f64();
+    let results = results
+        .into_inner()
+        .map_err(|_| anyhow::anyhow!("a run panicked"))?;
+    let mut by_exp: Vec<Vec<Metrics>> = vec![Vec::new(); EXPERIMENTS.len()];
+    for (i, r) in results.into_iter().enumerate() {
+        let c = &cfgs[i];
+        let m = r
+            .ok_or_else(|| anyhow::anyhow!("run {} seed {} produced nothing", c.name, c.seed))?
+            .map_err(|e| anyhow::anyhow!("run {} seed {} failed: {e}", c.name, c.seed))?;
+        let k = EXPERIMENTS.iter().position(|e| *e == c.name).unwrap_or(0);
+        by_exp[k].push(m);
+    }
+    let md = table(seeds, &seg, &by_exp);
+    if let Some(dir) = out.parent().filter(|d| !d.as_os_str().is_empty()) {
+        std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
+    }
+    std::fs::write(out, &md).with_context(|| format!("cannot write {}", out.display()))?;
+    print!("{md}");
+    println!("\n{n} runs in {wall:.0} s wall; wrote {}", out.display());
+    Ok(())
+}
+
+fn col(ms: &[Metrics], f: impl Fn(&Metrics) -> f64) -> Vec<f64> {
+    ms.iter().map(f).collect()
+}
+
+/// The markdown table (deterministic for given results).
+fn table(seeds: u64, seg: &SegmenterConfig, by_exp: &[Vec<Metrics>]) -> String {
+    let seg_name = match seg {
+        SegmenterConfig::Classical => "classical".to_string(),
+        SegmenterConfig::Oracle { error_rate } => format!("oracle (error rate {error_rate})"),
+    };
+    let mut s = String::new();
+    let _ = writeln!(s, "# Credibility: the paper's outcomes vs the twin's\n");
+    let _ = writeln!(
+        s,
+        "Produced by `mocomp credibility --seeds {seeds}` (paper controller, {seg_name} segmenter, seeds 1..={seeds}; \
+         mean ± sample sd over seeds, range in brackets). Errors are tip-to-ILM distance minus its start value; \
+         |drift| is the magnitude of the mean error over the last 10 s; lag and gain from the cross-correlation of \
+         needle and retina motion. Paper figures: `../shared/paper/` (abstract, Results, Discussion).\n"
+    );
+    let _ = writeln!(s, "| Experiment | Figure | Paper | Twin |");
+    let _ = writeln!(s, "|---|---|---|---|");
+    let paper_max = [
+        "~200 um (from ~40 s on)",
+        "smaller than (a) (\"performs better\")",
+        "> 80 um (abstract, 25 um runs)",
+        "max vertical shift 80 um",
+    ];
+    let paper_gain = [
+        "matches the stage",
+        "matches the stage",
+        "falls short of the stage amplitude",
+        "better matches the amplitude",
+    ];
+    for (k, name) in EXPERIMENTS.iter().take(4).enumerate() {
+        let m = &by_exp[k];
+        let maxe = col(m, |x| x.max_abs_error_um);
+        let rms = col(m, |x| x.rms_error_um);
+        let drift = col(m, |x| x.drift_um.abs());
+        let lag = col(m, |x| x.phase_lag_s);
+        let gain = col(m, |x| x.tracking_gain);
+        let per = col(m, |x| x.scan_period_mean_s);
+        let _ = writeln!(
+            s,
+            "| {name} | max \\|error\\| (um) | {} | {} [{}] |",
+            paper_max[k],
+            ms(&maxe, 1),
+            range(&maxe, 0)
+        );
+        let _ = writeln!(s, "| | RMS error (um) | — | {} |", ms(&rms, 1));
+        let _ = writeln!(
+            s,
+            "| | \\|drift\\| (um) | drift present (\"gradual vertical drift\") | {} [{}] |",
+            ms(&drift, 1),
+            range(&drift, 0)
+        );
+        let _ = writeln!(
+            s,
+            "| | phase lag (s) | about one scan (~0.1 s) | {} |",
+            ms(&lag, 3)
+        );
+        let _ = writeln!(
+            s,
+            "| | tracking gain | {} | {} |",
+            paper_gain[k],
+            ms(&gain, 2)
+        );
+        let _ = writeln!(s, "| | scan period mean (s) | ~0.1 | {} |", ms(&per, 3));
+    }
+    let m = &by_exp[4];
+    let succ = col(m, |x| x.successes.unwrap_or(0) as f64);
+    let n_inj = m.first().and_then(|x| x.injections).unwrap_or(0);
+    let vit = col(m, |x| x.vitreous_injections.unwrap_or(0) as f64);
+    let rpe = col(m, |x| x.rpe_violations.unwrap_or(0) as f64);
+    let fail = col(m, |x| x.insertion_failures.unwrap_or(0) as f64);
+    let maxe = col(m, |x| x.max_abs_error_um);
+    let _ = writeln!(
+        s,
+        "| paper-injection | successes of {n_inj} | 4 of 7 | {} [{}] |",
+        ms(&succ, 2),
+        range(&succ, 0)
+    );
+    let _ = writeln!(
+        s,
+        "| | into the vitreous | some (Discussion) | {} |",
+        ms(&vit, 2)
+    );
+    let _ = writeln!(s, "| | RPE violations | — | {} |", ms(&rpe, 2));
+    let _ = writeln!(
+        s,
+        "| | insertions that never reached the target | — | {} |",
+        ms(&fail, 2)
+    );
+    let _ = writeln!(s, "| | max \\|error\\| during injection (um) | needle \"leaves the tissue by around 100 um\" on the stage plot | {} |", ms(&maxe, 1));
+    s
 }

@@ -10,7 +10,9 @@ use mocomp_plot::{render_png, Panel, Series, BLUE, GREEN, ORANGE, RED};
 pub fn fig4(cfg: &ExperimentConfig, res: &RunResult) -> Result<Vec<u8>> {
     let s: Vec<_> = res.samples.iter().filter(|s| s.trial == 0).collect();
     let t: Vec<f64> = s.iter().map(|x| x.t_s).collect();
-    let (n0, s0) = s.first().map_or((0.0, 0.0), |x| (x.needle_tip_z_um, x.stage_z_um));
+    let (n0, s0) = s
+        .first()
+        .map_or((0.0, 0.0), |x| (x.needle_tip_z_um, x.stage_z_um));
     let m = &res.metrics;
     let mut top = vec![
         Series {

@@ -7,13 +7,19 @@ mod segment;
 
 use anyhow::{Context, Result};
 use clap::{Parser, Subcommand, ValueEnum};
-use mocomp_experiment::{output, presets, ControllerConfig, ExperimentConfig, ExperimentError, SegmenterConfig};
+use mocomp_experiment::{
+    output, presets, ControllerConfig, ExperimentConfig, ExperimentError, SegmenterConfig,
+};
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 use std::time::Instant;
 
 #[derive(Parser)]
-#[command(name = "mocomp", version, about = "OCT-guided motion compensation for robotic subretinal injection: digital twin, pipeline, controllers")]
+#[command(
+    name = "mocomp",
+    version,
+    about = "OCT-guided motion compensation for robotic subretinal injection: digital twin, pipeline, controllers"
+)]
 struct Cli {
     #[command(subcommand)]
     cmd: Cmd,
@@ -160,7 +166,11 @@ fn dispatch(cli: Cli) -> Result<()> {
                 (Some(SegArg::Classical), Some(_)) => {
                     return Err(user("--error-rate applies to the oracle segmenter only"))
                 }
-                (Some(SegArg::Oracle), r) => cfg.segmenter = SegmenterConfig::Oracle { error_rate: r.unwrap_or(0.0) },
+                (Some(SegArg::Oracle), r) => {
+                    cfg.segmenter = SegmenterConfig::Oracle {
+                        error_rate: r.unwrap_or(0.0),
+                    }
+                }
                 (None, Some(r)) => match &mut cfg.segmenter {
                     SegmenterConfig::Oracle { error_rate } => *error_rate = r,
                     _ => return Err(user("--error-rate applies to the oracle segmenter only")),
@@ -185,7 +195,11 @@ fn dispatch(cli: Cli) -> Result<()> {
             }
             segment::run(&inputs, any_size, &out)
         }
-        Cmd::Credibility { seeds, segmenter, out } => {
+        Cmd::Credibility {
+            seeds,
+            segmenter,
+            out,
+        } => {
             if seeds == 0 {
                 return Err(user("--seeds must be at least 1"));
             }
@@ -202,11 +216,14 @@ fn dispatch(cli: Cli) -> Result<()> {
 pub(crate) fn load_experiment(arg: &str) -> Result<ExperimentConfig> {
     let p = Path::new(arg);
     if arg.ends_with(".toml") || p.is_file() {
-        let text = std::fs::read_to_string(p).map_err(|e| user(format!("cannot read config `{arg}`: {e}")))?;
+        let text = std::fs::read_to_string(p)
+            .map_err(|e| user(format!("cannot read config `{arg}`: {e}")))?;
         ExperimentConfig::from_toml(&text).map_err(|e| user(format!("{arg}: {e}")))
     } else {
         presets::preset(arg).map_err(|e| match e {
-            ExperimentError::UnknownPreset(_) => user(format!("{e}; or give a path to a .toml config")),
+            ExperimentError::UnknownPreset(_) => {
+                user(format!("{e}; or give a path to a .toml config"))
+            }
             other => user(other),
         })
     }
@@ -218,22 +235,27 @@ fn progress_bar(quiet: bool, msg: &str) -> indicatif::ProgressBar {
     }
     let pb = indicatif::ProgressBar::new(1000);
     pb.set_style(
-        indicatif::ProgressStyle::with_template("{msg} [{bar:40}] {percent:>3}% {elapsed_precise} (eta {eta})")
-            .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar())
-            .progress_chars("=> "),
+        indicatif::ProgressStyle::with_template(
+            "{msg} [{bar:40}] {percent:>3}% {elapsed_precise} (eta {eta})",
+        )
+        .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar())
+        .progress_chars("=> "),
     );
     pb.set_message(msg.to_string());
     pb
 }
 
 fn run_and_write(cfg: &ExperimentConfig, out: &Path, quiet: bool) -> Result<()> {
-    std::fs::create_dir_all(out).with_context(|| format!("cannot create output folder {}", out.display()))?;
+    std::fs::create_dir_all(out)
+        .with_context(|| format!("cannot create output folder {}", out.display()))?;
     let pb = progress_bar(quiet, &format!("{} seed {}", cfg.name, cfg.seed));
     let t0 = Instant::now();
-    let res = mocomp_experiment::run(cfg, &mut |f| pb.set_position((f * 1000.0) as u64)).map_err(|e| match e {
-        ExperimentError::Runtime(_) => anyhow::Error::new(e),
-        other => user(other),
-    })?;
+    let res = mocomp_experiment::run(cfg, &mut |f| pb.set_position((f * 1000.0) as u64)).map_err(
+        |e| match e {
+            ExperimentError::Runtime(_) => anyhow::Error::new(e),
+            other => user(other),
+        },
+    )?;
     pb.finish_and_clear();
     let wall = t0.elapsed().as_secs_f64();
     let write = |name: &str, data: &[u8]| -> Result<()> {
@@ -249,16 +271,28 @@ fn run_and_write(cfg: &ExperimentConfig, out: &Path, quiet: bool) -> Result<()> 
     }
     write("plot.png", &figures::fig4(cfg, &res)?)?;
     let m = &res.metrics;
-    println!("{} (seed {}, controller {}, segmenter {})", m.preset, m.seed, m.controller, m.segmenter);
+    println!(
+        "{} (seed {}, controller {}, segmenter {})",
+        m.preset, m.seed, m.controller, m.segmenter
+    );
     println!(
         "  distance error: max |e| {:.1} um, RMS {:.1} um, drift {:+.1} um; phase lag {:.3} s; tracking gain {:.2}",
         m.max_abs_error_um, m.rms_error_um, m.drift_um, m.phase_lag_s, m.tracking_gain
     );
     println!(
         "  scans: {} (period mean {:.3} s, p95 {:.3} s, max {:.3} s; {} without ILM)",
-        m.scans, m.scan_period_mean_s, m.scan_period_p95_s, m.scan_period_max_s, m.scans_without_ilm
+        m.scans,
+        m.scan_period_mean_s,
+        m.scan_period_p95_s,
+        m.scan_period_max_s,
+        m.scans_without_ilm
     );
-    if let (Some(n), Some(s), Some(v), Some(r)) = (m.injections, m.successes, m.vitreous_injections, m.rpe_violations) {
+    if let (Some(n), Some(s), Some(v), Some(r)) = (
+        m.injections,
+        m.successes,
+        m.vitreous_injections,
+        m.rpe_violations,
+    ) {
         println!("  injections: {s}/{n} successful, {v} into the vitreous, {r} RPE violations");
     }
     println!(
@@ -267,6 +301,9 @@ fn run_and_write(cfg: &ExperimentConfig, out: &Path, quiet: bool) -> Result<()> 
         wall,
         m.simulated_s / wall.max(1e-9)
     );
-    println!("  wrote {}/{{timeseries.csv, scans.csv, metrics.json, plot.png, config.toml}}", out.display());
+    println!(
+        "  wrote {}/{{timeseries.csv, scans.csv, metrics.json, plot.png, config.toml}}",
+        out.display()
+    );
     Ok(())
 }

@@ -47,7 +47,10 @@ impl InsertionController {
         check("task.retract_mm_per_s", p.retract_mm_per_s, 0.0, 5.0)?;
         let n = (p.axis.0 * p.axis.0 + p.axis.1 * p.axis.1).sqrt();
         if !(n.is_finite() && (n - 1.0).abs() < 1e-6) {
-            return Err(ControlError::Param(format!("tool axis must be a unit vector (got {:?})", p.axis)));
+            return Err(ControlError::Param(format!(
+                "tool axis must be a unit vector (got {:?})",
+                p.axis
+            )));
         }
         Ok(Self {
             p,
@@ -123,6 +126,10 @@ mod tests {
         c.on_scan(&m(Some(0.42)));
         assert_eq!(c.state(), InsertionState::Reached);
         assert_eq!(c.on_scan(&m(Some(0.1))), TipVelocity::ZERO);
-        assert!(InsertionController::new(InsertionParams { target_depth: 1.5, ..p }).is_err());
+        assert!(InsertionController::new(InsertionParams {
+            target_depth: 1.5,
+            ..p
+        })
+        .is_err());
     }
 }

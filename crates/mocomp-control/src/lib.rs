@@ -25,7 +25,12 @@ pub trait Controller: Send {
     fn name(&self) -> &'static str;
     /// Computes the Z velocity command after a scan has been processed at
     /// `now_s`. Must return zero velocity when it cannot decide (safe state).
-    fn on_scan(&mut self, now_s: f64, m: &ScanMeasurement, robot: Option<TipPosition>) -> TipVelocity;
+    fn on_scan(
+        &mut self,
+        now_s: f64,
+        m: &ScanMeasurement,
+        robot: Option<TipPosition>,
+    ) -> TipVelocity;
     /// Forgets all history (a new trial).
     fn reset(&mut self);
 }
@@ -34,6 +39,8 @@ pub(crate) fn check(name: &str, v: f64, lo: f64, hi: f64) -> Result<(), ControlE
     if v.is_finite() && v >= lo && v <= hi {
         Ok(())
     } else {
-        Err(ControlError::Param(format!("{name} must be in {lo}..={hi} (got {v})")))
+        Err(ControlError::Param(format!(
+            "{name} must be in {lo}..={hi} (got {v})"
+        )))
     }
 }

@@ -38,7 +38,10 @@ impl PaperController {
     pub fn new(p: PaperParams) -> Result<Self, ControlError> {
         check("controller speed (um/s)", p.speed_um_per_s, 0.0, 5000.0)?;
         check("controller.threshold_um", p.threshold_um, 0.0, 1000.0)?;
-        Ok(Self { p, prev_ilm_um: None })
+        Ok(Self {
+            p,
+            prev_ilm_um: None,
+        })
     }
     /// V = factor * 4 A / T (paper Eq. 1).
     pub fn paper_speed_um_per_s(amplitude_um: f64, period_s: f64, factor: f64) -> f64 {
@@ -50,7 +53,12 @@ impl Controller for PaperController {
     fn name(&self) -> &'static str {
         "paper"
     }
-    fn on_scan(&mut self, _now_s: f64, m: &ScanMeasurement, _robot: Option<TipPosition>) -> TipVelocity {
+    fn on_scan(
+        &mut self,
+        _now_s: f64,
+        m: &ScanMeasurement,
+        _robot: Option<TipPosition>,
+    ) -> TipVelocity {
         // No ILM points: the authors' median is NaN and the comparison falls
         // through to zero velocity; the next scan has no reference either.
         let Some(cur) = m.ilm_median_um.filter(|v| v.is_finite()) else {

@@ -17,7 +17,9 @@ pub struct ManualClock {
 impl ManualClock {
     /// A clock starting at `t_s`.
     pub fn new(t_s: f64) -> Self {
-        Self { t_s: Cell::new(t_s) }
+        Self {
+            t_s: Cell::new(t_s),
+        }
     }
     /// Sets the current time.
     pub fn set(&self, t_s: f64) {

@@ -4,7 +4,9 @@ use thiserror::Error;
 #[derive(Debug, Error, Clone, PartialEq)]
 pub enum CoreError {
     /// An image buffer does not match its declared size.
-    #[error("image size mismatch: expected {expected_cols} A-scans x {expected_rows} rows, got {got}")]
+    #[error(
+        "image size mismatch: expected {expected_cols} A-scans x {expected_rows} rows, got {got}"
+    )]
     SizeMismatch {
         expected_cols: usize,
         expected_rows: usize,

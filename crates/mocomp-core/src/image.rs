@@ -45,7 +45,11 @@ impl BScan {
         }
     }
     /// Wraps an A-scan-major buffer, checking its size.
-    pub fn from_a_scan_major(a_scans: usize, rows: usize, data: Vec<u8>) -> Result<Self, CoreError> {
+    pub fn from_a_scan_major(
+        a_scans: usize,
+        rows: usize,
+        data: Vec<u8>,
+    ) -> Result<Self, CoreError> {
         if data.len() != a_scans * rows {
             return Err(CoreError::SizeMismatch {
                 expected_cols: a_scans,
@@ -53,7 +57,11 @@ impl BScan {
                 got: format!("{} bytes", data.len()),
             });
         }
-        Ok(Self { a_scans, rows, data })
+        Ok(Self {
+            a_scans,
+            rows,
+            data,
+        })
     }
     /// Builds a B-scan from a row-major image (`img[row * width + col]`), as
     /// image files store it.
@@ -219,9 +227,14 @@ impl B5Scan {
             t_start_s: 0.0,
             t_end_s: 0.0,
             t_bscan_s: vec![0.0; g.n_bscans],
-            bscans: (0..g.n_bscans).map(|_| BScan::zeros(g.a_scans, g.rows)).collect(),
-            truth: with_truth
-                .then(|| (0..g.n_bscans).map(|_| LabelMap::zeros(g.a_scans, g.rows)).collect()),
+            bscans: (0..g.n_bscans)
+                .map(|_| BScan::zeros(g.a_scans, g.rows))
+                .collect(),
+            truth: with_truth.then(|| {
+                (0..g.n_bscans)
+                    .map(|_| LabelMap::zeros(g.a_scans, g.rows))
+                    .collect()
+            }),
         }
     }
     /// Mid-acquisition time of the whole B5-scan.

@@ -9,7 +9,12 @@ fn main() {
     let spec = TwinSpec::default();
     let g = spec.geometry;
     let motion = Motion::new(
-        &MotionSpec::Sinusoid { amplitude_um: 100.0, period_s: 5.0, phase_rad: 0.0, random_phase: false },
+        &MotionSpec::Sinusoid {
+            amplitude_um: 100.0,
+            period_s: 5.0,
+            phase_rad: 0.0,
+            random_phase: false,
+        },
         1,
         30.0,
     )
@@ -17,7 +22,9 @@ fn main() {
     let mut twin = Twin::new(&spec, motion, 1, true).unwrap();
     twin.place_tip_above_ilm(200.0);
     let mut scan = B5Scan::allocate(&g, true);
-    let mut labels: Vec<LabelMap> = (0..g.n_bscans).map(|_| LabelMap::zeros(g.a_scans, g.rows)).collect();
+    let mut labels: Vec<LabelMap> = (0..g.n_bscans)
+        .map(|_| LabelMap::zeros(g.a_scans, g.rows))
+        .collect();
     let mut seg = ClassicalSegmenter::default();
     let mut surf = Surfaces::new(g.n_bscans, g.a_scans);
     let mut an = SurfaceAnalyzer::new(&g, 1);

@@ -120,22 +120,17 @@ impl ControllerConfig {
 }
 
 /// Segmenter selection.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
 #[serde(tag = "kind", rename_all = "snake_case", deny_unknown_fields)]
 pub enum SegmenterConfig {
     /// Training-free detector on the rendered pixels.
+    #[default]
     Classical,
     /// The twin's ground truth with injected wrong scans.
     Oracle {
         #[serde(default)]
         error_rate: f64,
     },
-}
-
-impl Default for SegmenterConfig {
-    fn default() -> Self {
-        SegmenterConfig::Classical
-    }
 }
 
 /// Output sampling.
@@ -193,11 +188,14 @@ impl ExperimentConfig {
     /// Checks every value; the message names the field.
     pub fn validate(&self) -> Result<(), ExperimentError> {
         num("duration_s", self.duration_s, 0.5, 36_000.0)?;
-        self.motion
-            .validate()
-            .map_err(|e| err(e.to_string()))?;
+        self.motion.validate().map_err(|e| err(e.to_string()))?;
         self.twin.validate().map_err(|e| err(e.to_string()))?;
-        num("output.sample_period_s", self.output.sample_period_s, 0.001, 1.0)?;
+        num(
+            "output.sample_period_s",
+            self.output.sample_period_s,
+            0.001,
+            1.0,
+        )?;
         match &self.task {
             TaskConfig::HoldDistance { start_height_um } => {
                 pair("task.start_height_um", *start_height_um, 0.0, 2000.0)?;
@@ -214,7 +212,9 @@ impl ExperimentConfig {
                 insertion_timeout_s,
             } => {
                 if *trials == 0 || *trials > 100_000 {
-                    return Err(err(format!("task.trials must be in 1..=100000 (got {trials})")));
+                    return Err(err(format!(
+                        "task.trials must be in 1..=100000 (got {trials})"
+                    )));
                 }
                 pair("task.start_height_um", *start_height_um, 0.0, 2000.0)?;
                 num("task.target_depth", *target_depth, 0.01, 0.99)?;
@@ -223,7 +223,12 @@ impl ExperimentConfig {
                 num("task.retract_mm_per_s", *retract_mm_per_s, 0.0, 5.0)?;
                 num("task.volume_ml", *volume_ml, 1e-6, 10.0)?;
                 num("task.rate_ml_per_min", *rate_ml_per_min, 1e-3, 100.0)?;
-                num("task.insertion_timeout_s", *insertion_timeout_s, 0.5, 3600.0)?;
+                num(
+                    "task.insertion_timeout_s",
+                    *insertion_timeout_s,
+                    0.5,
+                    3600.0,
+                )?;
             }
         }
         match &self.controller {
@@ -298,7 +303,9 @@ start_height_um = [100.0, 300.0]
                 .to_string();
             assert!(e.contains(field), "{to}: {e}");
         }
-        let e = ExperimentConfig::from_toml("name = 3").unwrap_err().to_string();
+        let e = ExperimentConfig::from_toml("name = 3")
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("malformed"), "{e}");
     }
 }

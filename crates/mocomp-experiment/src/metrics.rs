@@ -95,40 +95,51 @@ pub fn lag_and_gain(leader: &[f64], follower: &[f64], dt_s: f64, max_lag_s: f64)
     }
     let a = detrend(&leader[..n]);
     let b = detrend(&follower[..n]);
-    let energy: f64 = a.iter().map(|x| x * x).sum();
+    let kmax = ((max_lag_s / dt_s).round() as isize).min(n as isize / 4);
+    // A fixed leader window, so every lag compares the same samples; the
+    // normalised correlation peaks exactly at the true lag of a scaled,
+    // shifted copy (Cauchy-Schwarz), free of window-edge bias.
+    let w0 = kmax as usize;
+    let w1 = n - kmax as usize;
+    let energy: f64 = a[w0..w1].iter().map(|x| x * x).sum();
     if energy <= 1e-12 {
         return (0.0, 0.0);
     }
-    let kmax = ((max_lag_s / dt_s) as isize).min(n as isize / 2);
-    let corr = |k: isize| -> f64 {
-        // follower(t + k) against leader(t)
-        let mut s = 0.0;
-        let mut cnt = 0usize;
-        for i in 0..n as isize {
-            let j = i + k;
-            if j >= 0 && j < n as isize {
-                s += a[i as usize] * b[j as usize];
-                cnt += 1;
-            }
+    let dot = |k: isize| -> (f64, f64) {
+        let (mut s, mut e) = (0.0, 0.0);
+        for i in w0..w1 {
+            let y = b[(i as isize + k) as usize];
+            s += a[i] * y;
+            e += y * y;
         }
-        s / cnt.max(1) as f64
+        (s, e)
     };
-    let cs: Vec<f64> = (-kmax..=kmax).map(corr).collect();
-    let (imax, &cmax) = cs
+    let ncc: Vec<f64> = (-kmax..=kmax)
+        .map(|k| {
+            let (s, e) = dot(k);
+            if e > 1e-12 {
+                s / (energy * e).sqrt()
+            } else {
+                0.0
+            }
+        })
+        .collect();
+    let imax = ncc
         .iter()
         .enumerate()
         .max_by(|x, y| x.1.total_cmp(y.1))
-        .unwrap_or((0, &0.0));
+        .map_or(0, |(i, _)| i);
     let mut off = 0.0;
-    if imax > 0 && imax + 1 < cs.len() {
-        let (l, c, r) = (cs[imax - 1], cs[imax], cs[imax + 1]);
+    if imax > 0 && imax + 1 < ncc.len() {
+        let (l, c, r) = (ncc[imax - 1], ncc[imax], ncc[imax + 1]);
         let den = l - 2.0 * c + r;
         if den.abs() > 1e-15 {
             off = (0.5 * (l - r) / den).clamp(-0.5, 0.5);
         }
     }
-    let lag = (imax as f64 - kmax as f64 + off) * dt_s;
-    let gain = cmax / (energy / n as f64);
+    let k_best = imax as isize - kmax;
+    let lag = (k_best as f64 + off) * dt_s;
+    let gain = dot(k_best).0 / energy;
     (lag, gain)
 }
 

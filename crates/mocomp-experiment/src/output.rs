@@ -5,7 +5,8 @@ use crate::runner::RunResult;
 use std::fmt::Write;
 
 fn opt(v: Option<f64>, prec: usize) -> String {
-    v.filter(|x| x.is_finite()).map_or(String::new(), |x| format!("{x:.prec$}"))
+    v.filter(|x| x.is_finite())
+        .map_or(String::new(), |x| format!("{x:.prec$}"))
 }
 
 /// `timeseries.csv`: one row per sample period. Z is depth (downward
@@ -87,7 +88,8 @@ pub fn trials_csv(r: &RunResult) -> String {
 
 /// `metrics.json`.
 pub fn metrics_json(r: &RunResult) -> String {
-    let mut s = serde_json::to_string_pretty(&r.metrics).unwrap_or_else(|e| format!("{{\"error\": \"{e}\"}}"));
+    let mut s = serde_json::to_string_pretty(&r.metrics)
+        .unwrap_or_else(|e| format!("{{\"error\": \"{e}\"}}"));
     s.push('\n');
     s
 }

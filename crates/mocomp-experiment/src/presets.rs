@@ -8,9 +8,18 @@ pub const PRESETS: &[(&str, &str)] = &[
     ("paper-fig4b", include_str!("../presets/paper-fig4b.toml")),
     ("paper-fig4c", include_str!("../presets/paper-fig4c.toml")),
     ("paper-fig4d", include_str!("../presets/paper-fig4d.toml")),
-    ("paper-injection", include_str!("../presets/paper-injection.toml")),
-    ("physio-supine", include_str!("../presets/physio-supine.toml")),
-    ("physio-seated", include_str!("../presets/physio-seated.toml")),
+    (
+        "paper-injection",
+        include_str!("../presets/paper-injection.toml"),
+    ),
+    (
+        "physio-supine",
+        include_str!("../presets/physio-supine.toml"),
+    ),
+    (
+        "physio-seated",
+        include_str!("../presets/physio-seated.toml"),
+    ),
 ];
 
 /// The parsed preset `name`.
@@ -33,6 +42,9 @@ mod tests {
             assert_eq!(&c.name, name);
             assert!(!c.description.is_empty());
         }
-        assert!(matches!(preset("nope"), Err(ExperimentError::UnknownPreset(_))));
+        assert!(matches!(
+            preset("nope"),
+            Err(ExperimentError::UnknownPreset(_))
+        ));
     }
 }

@@ -106,7 +106,11 @@ fn make_segmenter(cfg: &SegmenterConfig, seed: u64) -> Box<dyn Segmenter> {
     }
 }
 
-fn make_controller(cfg: &ControllerConfig, motion: &Motion, duration_s: f64) -> Result<Box<dyn Controller>, ExperimentError> {
+fn make_controller(
+    cfg: &ControllerConfig,
+    motion: &Motion,
+    duration_s: f64,
+) -> Result<Box<dyn Controller>, ExperimentError> {
     match cfg {
         ControllerConfig::Paper {
             speed_factor,
@@ -136,7 +140,10 @@ pub fn segmenter_name(cfg: &SegmenterConfig) -> &'static str {
 }
 
 /// Runs an experiment. `progress` receives the completed fraction.
-pub fn run(cfg: &ExperimentConfig, progress: &mut dyn FnMut(f64)) -> Result<RunResult, ExperimentError> {
+pub fn run(
+    cfg: &ExperimentConfig,
+    progress: &mut dyn FnMut(f64),
+) -> Result<RunResult, ExperimentError> {
     cfg.validate()?;
     let (n_trials, trial_len_s) = match &cfg.task {
         TaskConfig::HoldDistance { .. } => (1, cfg.duration_s),
@@ -146,7 +153,10 @@ pub fn run(cfg: &ExperimentConfig, progress: &mut dyn FnMut(f64)) -> Result<RunR
             rate_ml_per_min,
             insertion_timeout_s,
             ..
-        } => (*trials, insertion_timeout_s + 60.0 * volume_ml / rate_ml_per_min + 1.0),
+        } => (
+            *trials,
+            insertion_timeout_s + 60.0 * volume_ml / rate_ml_per_min + 1.0,
+        ),
     };
     let mut out = RunResult {
         samples: Vec::new(),
@@ -175,11 +185,18 @@ pub fn run(cfg: &ExperimentConfig, progress: &mut dyn FnMut(f64)) -> Result<RunR
         let samples = &out.samples[first_sample..];
         let window: Vec<&Sample> = match cfg.task {
             TaskConfig::HoldDistance { .. } => samples.iter().collect(),
-            TaskConfig::Injection { .. } => samples.iter().filter(|s| s.phase == Phase::Inject).collect(),
+            TaskConfig::Injection { .. } => samples
+                .iter()
+                .filter(|s| s.phase == Phase::Inject)
+                .collect(),
         };
         errors.extend(window.iter().map(|s| s.distance_error_um));
         if let Some(last) = window.last() {
-            let tail_s = if matches!(cfg.task, TaskConfig::HoldDistance { .. }) { 10.0 } else { 2.0 };
+            let tail_s = if matches!(cfg.task, TaskConfig::HoldDistance { .. }) {
+                10.0
+            } else {
+                2.0
+            };
             let tail: Vec<f64> = window
                 .iter()
                 .filter(|s| s.t_s >= last.t_s - tail_s)
@@ -192,7 +209,10 @@ pub fn run(cfg: &ExperimentConfig, progress: &mut dyn FnMut(f64)) -> Result<RunR
                 lags.push(lag_and_gain(&lead, &foll, cfg.output.sample_period_s, 1.0));
             }
         }
-        let times: Vec<f64> = out.scans[first_scan..].iter().map(|s| s.t_processed_s).collect();
+        let times: Vec<f64> = out.scans[first_scan..]
+            .iter()
+            .map(|s| s.t_processed_s)
+            .collect();
         let (pm, pp, px) = period_stats(&times);
         periods.push(pm);
         periods_p95.push(pp);
@@ -201,7 +221,13 @@ pub fn run(cfg: &ExperimentConfig, progress: &mut dyn FnMut(f64)) -> Result<RunR
             out.trials.push(r);
         }
     }
-    let mean = |v: &[f64]| if v.is_empty() { 0.0 } else { v.iter().sum::<f64>() / v.len() as f64 };
+    let mean = |v: &[f64]| {
+        if v.is_empty() {
+            0.0
+        } else {
+            v.iter().sum::<f64>() / v.len() as f64
+        }
+    };
     let (max_abs, rms) = max_and_rms(&errors);
     let m = &mut out.metrics;
     m.max_abs_error_um = round6(max_abs);
@@ -213,7 +239,11 @@ pub fn run(cfg: &ExperimentConfig, progress: &mut dyn FnMut(f64)) -> Result<RunR
     m.scan_period_p95_s = round6(mean(&periods_p95));
     m.scan_period_max_s = round6(period_max);
     m.scans = out.scans.len();
-    m.scans_without_ilm = out.scans.iter().filter(|s| s.m.ilm_median_um.is_none()).count();
+    m.scans_without_ilm = out
+        .scans
+        .iter()
+        .filter(|s| s.m.ilm_median_um.is_none())
+        .count();
     m.simulated_s = round6(out.samples.last().map_or(0.0, |_| {
         out.samples.len() as f64 * cfg.output.sample_period_s
     }));
@@ -268,7 +298,8 @@ fn run_trial(
     out: &mut RunResult,
     progress: &mut dyn FnMut(f64),
 ) -> Result<Option<TrialOutcome>, ExperimentError> {
-    let motion = Motion::new(&cfg.motion, seed, max_len_s + 1.0).map_err(|e| ExperimentError::Config(e.to_string()))?;
+    let motion = Motion::new(&cfg.motion, seed, max_len_s + 1.0)
+        .map_err(|e| ExperimentError::Config(e.to_string()))?;
     let mut controller = make_controller(&cfg.controller, &motion, cfg.duration_s.max(max_len_s))?;
     let mut segmenter = make_segmenter(&cfg.segmenter, seed);
     let mut twin = Twin::new(&cfg.twin, motion, seed, segmenter.needs_pixels())
@@ -276,9 +307,10 @@ fn run_trial(
     let g = *twin.geometry();
     let mut rng = Rng::derive(seed, "task");
     let (lo, hi) = match &cfg.task {
-        TaskConfig::HoldDistance { start_height_um } | TaskConfig::Injection { start_height_um, .. } => {
-            (start_height_um[0], start_height_um[1])
-        }
+        TaskConfig::HoldDistance { start_height_um }
+        | TaskConfig::Injection {
+            start_height_um, ..
+        } => (start_height_um[0], start_height_um[1]),
     };
     twin.place_tip_above_ilm(rng.range(lo, hi));
     let mut insertion = match &cfg.task {
@@ -309,12 +341,21 @@ fn run_trial(
         _ => 0.0,
     };
     let timeout_s = match &cfg.task {
-        TaskConfig::Injection { insertion_timeout_s, .. } => *insertion_timeout_s,
+        TaskConfig::Injection {
+            insertion_timeout_s,
+            ..
+        } => *insertion_timeout_s,
         _ => f64::INFINITY,
     };
-    let mut phase = if insertion.is_some() { Phase::Insert } else { Phase::Hold };
+    let mut phase = if insertion.is_some() {
+        Phase::Insert
+    } else {
+        Phase::Hold
+    };
     let mut scan = B5Scan::allocate(&g, true);
-    let mut labels: Vec<LabelMap> = (0..g.n_bscans).map(|_| LabelMap::zeros(g.a_scans, g.rows)).collect();
+    let mut labels: Vec<LabelMap> = (0..g.n_bscans)
+        .map(|_| LabelMap::zeros(g.a_scans, g.rows))
+        .collect();
     let mut surfaces = Surfaces::new(g.n_bscans, g.a_scans);
     let mut analyzer = SurfaceAnalyzer::new(&g, seed);
     let mut pending: VecDeque<(f64, ScanMeasurement, f64, f64)> = VecDeque::with_capacity(16);
@@ -358,12 +399,16 @@ fn run_trial(
         }
         // Processed scans reach the controller in order.
         while pending.front().is_some_and(|p| p.0 <= t) {
-            let Some((done, m, t0, t1)) = pending.pop_front() else { break };
+            let Some((done, m, t0, t1)) = pending.pop_front() else {
+                break;
+            };
             let robot = twin.measured(t);
             let v = match phase {
                 Phase::Hold => controller.on_scan(t, &m, robot),
                 Phase::Insert => {
-                    let ins = insertion.as_mut().expect("insertion controller in Insert phase");
+                    let ins = insertion
+                        .as_mut()
+                        .expect("insertion controller in Insert phase");
                     let v = ins.on_scan(&m);
                     if ins.state() == InsertionState::Reached {
                         phase = Phase::Inject;
@@ -417,7 +462,9 @@ fn run_trial(
             }
         }
         if k % sample_every == 0 {
-            let (seq, ilm) = pending_event.take().map_or((None, None), |(s, i)| (Some(s), i));
+            let (seq, ilm) = pending_event
+                .take()
+                .map_or((None, None), |(s, i)| (Some(s), i));
             let distance = truth.distance_um();
             out.samples.push(Sample {
                 trial,

@@ -8,6 +8,7 @@
 //!   is dark), searched above the needle if there is one;
 //! - RPE: the brightest band 85..215 rows below the ILM (the RPE is the most
 //!   hyper-reflective retinal layer).
+//!
 //! Each edge is placed at the half-maximum crossing between the level above
 //! and the peak below, interpolated to sub-row precision; a surface at
 //! fractional row `f` labels rows `>= ceil(f)` (the twin's convention). A
@@ -82,9 +83,15 @@ impl ClassicalSegmenter {
     }
 
     /// Segments one B-scan into `out` (also used for single images).
-    pub fn segment_bscan(&mut self, img: &BScan, out: &mut LabelMap) -> Result<(), PerceptionError> {
+    pub fn segment_bscan(
+        &mut self,
+        img: &BScan,
+        out: &mut LabelMap,
+    ) -> Result<(), PerceptionError> {
         if img.a_scans() != out.a_scans() || img.rows() != out.rows() {
-            return Err(PerceptionError::Buffers("image and label sizes differ".into()));
+            return Err(PerceptionError::Buffers(
+                "image and label sizes differ".into(),
+            ));
         }
         if self.scratch.is_empty() {
             self.scratch.push(Scratch::default());
@@ -115,7 +122,8 @@ impl Segmenter for ClassicalSegmenter {
                 )));
             }
         }
-        self.scratch.resize_with(scan.bscans.len(), Scratch::default);
+        self.scratch
+            .resize_with(scan.bscans.len(), Scratch::default);
         let p = &self.p;
         let jobs: Vec<_> = scan
             .bscans
@@ -123,7 +131,9 @@ impl Segmenter for ClassicalSegmenter {
             .zip(self.scratch.iter_mut())
             .zip(out.iter_mut())
             .collect();
-        parallel_for_each(jobs, self.threads, |((img, sc), lab)| segment_one(p, img, sc, lab));
+        parallel_for_each(jobs, self.threads, |((img, sc), lab)| {
+            segment_one(p, img, sc, lab)
+        });
         Ok(())
     }
 }
@@ -202,7 +212,8 @@ fn segment_one(p: &ClassicalParams, img: &BScan, sc: &mut Scratch, out: &mut Lab
             }
             s[0] = 3 * lat[0] + lat[1] + lat[2];
             s[1] = 2 * lat[0] + lat[1] + lat[2] + lat[3];
-            s[rows_u - 2] = lat[rows_u - 4] + lat[rows_u - 3] + 2 * lat[rows_u - 2] + lat[rows_u - 1];
+            s[rows_u - 2] =
+                lat[rows_u - 4] + lat[rows_u - 3] + 2 * lat[rows_u - 2] + lat[rows_u - 1];
             s[rows_u - 1] = lat[rows_u - 3] + lat[rows_u - 2] + 3 * lat[rows_u - 1];
         }
         let raw = img.a_scan(c);
@@ -272,7 +283,9 @@ fn segment_one(p: &ClassicalParams, img: &BScan, sc: &mut Scratch, out: &mut Lab
         // RPE: brightest 5-row band in the window below the ILM.
         let il = ilm_f.max(0.0) as usize;
         let w0 = il + p.rpe_window_rows[0];
-        let w1 = (il + p.rpe_window_rows[1]).min(needle_r).min(rows.saturating_sub(6));
+        let w1 = (il + p.rpe_window_rows[1])
+            .min(needle_r)
+            .min(rows.saturating_sub(6));
         if w0 + 8 >= w1 {
             continue;
         }
@@ -288,7 +301,11 @@ fn segment_one(p: &ClassicalParams, img: &BScan, sc: &mut Scratch, out: &mut Lab
         // Top edge: half-way between the dark band above and the peak.
         let lo_start = pk_r.saturating_sub(22).max(w0.saturating_sub(10));
         let lo = s[lo_start..pk_r].iter().copied().min().unwrap_or(0) as f32;
-        let pk = s[pk_r.saturating_sub(2)..(pk_r + 4).min(rows)].iter().copied().max().unwrap_or(0) as f32;
+        let pk = s[pk_r.saturating_sub(2)..(pk_r + 4).min(rows)]
+            .iter()
+            .copied()
+            .max()
+            .unwrap_or(0) as f32;
         if pk - lo < 0.5 * rise * 25.0 {
             continue;
         }
@@ -315,7 +332,11 @@ fn half_max_up(s: &[u16], r: usize, above: usize, below: usize) -> f32 {
     let b0 = r.saturating_sub(above);
     let b1 = r.saturating_sub(3).max(b0 + 1);
     let bg = s[b0..b1].iter().map(|&v| v as f32).sum::<f32>() / (b1 - b0) as f32;
-    let pk = s[r..(r + below).min(rows)].iter().copied().max().unwrap_or(0) as f32;
+    let pk = s[r..(r + below).min(rows)]
+        .iter()
+        .copied()
+        .max()
+        .unwrap_or(0) as f32;
     let half = 0.5 * (bg + pk);
     let mut k = r.saturating_sub(5).max(1);
     while k < rows - 1 && (s[k] as f32) < half {
@@ -337,7 +358,12 @@ fn lateral_outliers(v: &mut [f32], scratch: &mut Vec<f32>, window: usize, tol: f
             continue;
         }
         scratch.clear();
-        scratch.extend(orig[c.saturating_sub(h)..(c + h + 1).min(n)].iter().copied().filter(|x| !x.is_nan()));
+        scratch.extend(
+            orig[c.saturating_sub(h)..(c + h + 1).min(n)]
+                .iter()
+                .copied()
+                .filter(|x| !x.is_nan()),
+        );
         if scratch.len() < 3 {
             drop.push(c);
             continue;
@@ -359,10 +385,18 @@ fn write_labels(p: &ClassicalParams, sc: &Scratch, out: &mut LabelMap) {
     for c in 0..out.a_scans() {
         let col = out.a_scan_mut(c);
         col.fill(Label::Background as u8);
-        let nr = if sc.needle[c].is_nan() { rows } else { idx(sc.needle[c]) };
+        let nr = if sc.needle[c].is_nan() {
+            rows
+        } else {
+            idx(sc.needle[c])
+        };
         if !sc.ilm[c].is_nan() {
             let i = idx(sc.ilm[c]).min(nr);
-            let r = if sc.rpe[c].is_nan() { (i + p.band_rows).min(nr) } else { idx(sc.rpe[c]).min(nr) };
+            let r = if sc.rpe[c].is_nan() {
+                (i + p.band_rows).min(nr)
+            } else {
+                idx(sc.rpe[c]).min(nr)
+            };
             col[i..r.max(i)].fill(Label::Ilm as u8);
             if !sc.rpe[c].is_nan() {
                 let e = (r + 8).min(nr);

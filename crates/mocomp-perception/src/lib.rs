@@ -20,7 +20,9 @@ pub enum PerceptionError {
     #[error("bad scan: {0}")]
     BadScan(String),
     /// The oracle was given a scan without ground truth.
-    #[error("the oracle segmenter needs ground truth, and this scan has none (real scans never do)")]
+    #[error(
+        "the oracle segmenter needs ground truth, and this scan has none (real scans never do)"
+    )]
     NoTruth,
     /// Output buffers do not match the scan.
     #[error("label buffers do not match the scan: {0}")]

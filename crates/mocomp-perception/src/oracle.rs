@@ -14,7 +14,11 @@ impl OracleSegmenter {
     /// An oracle with a wrong-scan rate in 0..=1 and its own RNG stream.
     pub fn new(error_rate: f64, seed: u64) -> Self {
         Self {
-            error_rate: if error_rate.is_finite() { error_rate.clamp(0.0, 1.0) } else { 0.0 },
+            error_rate: if error_rate.is_finite() {
+                error_rate.clamp(0.0, 1.0)
+            } else {
+                0.0
+            },
             rng: Rng::derive(seed, "oracle"),
         }
     }
@@ -37,7 +41,8 @@ impl Segmenter for OracleSegmenter {
             let n = out[0].a_scans();
             let span = (self.rng.range(0.3, 0.7) * n as f64) as usize;
             let start = self.rng.below(n - span + 1);
-            let shift = self.rng.range(10.0, 60.0) as isize * if self.rng.chance(0.5) { 1 } else { -1 };
+            let shift =
+                self.rng.range(10.0, 60.0) as isize * if self.rng.chance(0.5) { 1 } else { -1 };
             for lab in out.iter_mut() {
                 let rows = lab.rows() as isize;
                 for c in start..start + span {
@@ -45,7 +50,11 @@ impl Segmenter for OracleSegmenter {
                     let src: Vec<u8> = col.to_vec();
                     for (r, v) in col.iter_mut().enumerate() {
                         let s = r as isize - shift;
-                        let moved = if (0..rows).contains(&s) { src[s as usize] } else { 0 };
+                        let moved = if (0..rows).contains(&s) {
+                            src[s as usize]
+                        } else {
+                            0
+                        };
                         // Keep the needle where it is; move the retina labels.
                         *v = if src[r] == Label::Needle as u8 {
                             src[r]

@@ -252,10 +252,12 @@ impl SurfaceAnalyzer {
             }
         }
         self.zs.clear();
-        self.zs.extend(tips_z.iter().copied().filter(|v| !v.is_nan()));
+        self.zs
+            .extend(tips_z.iter().copied().filter(|v| !v.is_nan()));
         let z = median_in_place(&mut self.zs)?;
         self.zs.clear();
-        self.zs.extend(tips_x.iter().copied().filter(|v| !v.is_nan()));
+        self.zs
+            .extend(tips_x.iter().copied().filter(|v| !v.is_nan()));
         let x = median_in_place(&mut self.zs)?;
         // Line direction (dx, dz) in um: the normal (nx, ny) in px space.
         let (dxp, dzp) = (ny, -nx);
@@ -315,7 +317,10 @@ mod tests {
         assert!((g.col_of(tip.x_um) - 400.0).abs() < 1e-9);
         // Tip at row 300; ILM at 252 (median over b), RPE at 390.
         let rel = m.relative_depth.unwrap();
-        assert!((rel - (300.0 - 252.0) / (390.0 - 252.0)).abs() < 0.02, "{rel}");
+        assert!(
+            (rel - (300.0 - 252.0) / (390.0 - 252.0)).abs() < 0.02,
+            "{rel}"
+        );
         assert!((m.ilm_coverage - 0.6).abs() < 0.01);
         // Slope: 1/1.7 columns per row -> um: (4/1.7)/3.3.
         assert!((tip.slope_dx_dz - (4.0 / 1.7) / g.um_per_row).abs() < 0.05);

@@ -25,7 +25,9 @@ fn evaluate(scenes: u64, dump: Option<&str>) -> Errors {
     let spec = TwinSpec::default();
     let g = spec.geometry;
     let mut seg = ClassicalSegmenter::default();
-    let mut labels: Vec<LabelMap> = (0..g.n_bscans).map(|_| LabelMap::zeros(g.a_scans, g.rows)).collect();
+    let mut labels: Vec<LabelMap> = (0..g.n_bscans)
+        .map(|_| LabelMap::zeros(g.a_scans, g.rows))
+        .collect();
     let mut s_pred = Surfaces::new(g.n_bscans, g.a_scans);
     let mut s_true = Surfaces::new(g.n_bscans, g.a_scans);
     for seed in 0..scenes {
@@ -42,7 +44,11 @@ fn evaluate(scenes: u64, dump: Option<&str>) -> Errors {
         .unwrap();
         let mut twin = Twin::new(&spec, motion, 1000 + seed, true).unwrap();
         // Half the scenes with the tip above the retina, half inside it.
-        let h = if seed % 2 == 0 { 150.0 + 20.0 * seed as f64 } else { -120.0 };
+        let h = if seed % 2 == 0 {
+            150.0 + 20.0 * seed as f64
+        } else {
+            -120.0
+        };
         twin.place_tip_above_ilm(h);
         let mut scan = B5Scan::allocate(&g, true);
         twin.advance_to(0.2);
@@ -109,5 +115,9 @@ fn classical_segmenter_meets_the_surface_targets() {
     assert!(mi <= 1.0, "ILM median abs error {mi} rows");
     assert!(mr <= 1.0, "RPE median abs error {mr} rows");
     assert!(mt <= 3.0, "tip median abs error {mt} rows");
-    assert!(miss < 0.2, "ILM missed on {:.1}% of visible A-scans", 100.0 * miss);
+    assert!(
+        miss < 0.2,
+        "ILM missed on {:.1}% of visible A-scans",
+        100.0 * miss
+    );
 }

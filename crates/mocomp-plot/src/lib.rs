@@ -115,7 +115,9 @@ fn fmt_tick(v: f64) -> String {
 /// Renders stacked panels into a PNG of `width` x `height` pixels.
 pub fn render_png(panels: &[Panel], width: u32, height: u32) -> Result<Vec<u8>, PlotError> {
     if panels.is_empty() || width < 200 || height < 150 {
-        return Err(PlotError::Bad("need at least one panel and 200x150 pixels".into()));
+        return Err(PlotError::Bad(
+            "need at least one panel and 200x150 pixels".into(),
+        ));
     }
     let mut cv = Canvas {
         w: width,
@@ -146,27 +148,49 @@ pub fn render_png(panels: &[Panel], width: u32, height: u32) -> Result<Vec<u8>, 
             x1 = x0 + 1.0;
         }
         let pad = 0.06 * (y1 - y0).max(1e-9);
-        let (y0, y1) = if (y1 - y0).abs() < 1e-9 { (y0 - 1.0, y1 + 1.0) } else { (y0 - pad, y1 + pad) };
+        let (y0, y1) = if (y1 - y0).abs() < 1e-9 {
+            (y0 - 1.0, y1 + 1.0)
+        } else {
+            (y0 - pad, y1 + pad)
+        };
         let sx = |x: f64| l + ((x - x0) / (x1 - x0) * (r - l) as f64).round() as i32;
         let sy = |y: f64| b - ((y - y0) / (y1 - y0) * (b - t) as f64).round() as i32;
         // Grid and ticks.
         let grid = PrimitiveStyle::with_stroke(rgb([225, 225, 225]), 1);
         for v in ticks(y0, y1, 6) {
             let y = sy(v);
-            let _ = Line::new(Point::new(l, y), Point::new(r, y)).into_styled(grid).draw(&mut cv);
-            let _ = Text::with_alignment(&fmt_tick(v), Point::new(l - 6, y + 4), grey, Alignment::Right).draw(&mut cv);
+            let _ = Line::new(Point::new(l, y), Point::new(r, y))
+                .into_styled(grid)
+                .draw(&mut cv);
+            let _ = Text::with_alignment(
+                &fmt_tick(v),
+                Point::new(l - 6, y + 4),
+                grey,
+                Alignment::Right,
+            )
+            .draw(&mut cv);
         }
         for v in ticks(x0, x1, 10) {
             let x = sx(v);
-            let _ = Line::new(Point::new(x, t), Point::new(x, b)).into_styled(grid).draw(&mut cv);
-            let _ = Text::with_alignment(&fmt_tick(v), Point::new(x, b + 15), grey, Alignment::Center).draw(&mut cv);
+            let _ = Line::new(Point::new(x, t), Point::new(x, b))
+                .into_styled(grid)
+                .draw(&mut cv);
+            let _ =
+                Text::with_alignment(&fmt_tick(v), Point::new(x, b + 15), grey, Alignment::Center)
+                    .draw(&mut cv);
         }
         let _ = Rectangle::new(Point::new(l, t), Size::new((r - l) as u32, (b - t) as u32))
             .into_styled(PrimitiveStyle::with_stroke(Rgb888::BLACK, 1))
             .draw(&mut cv);
         let _ = Text::new(&p.title, Point::new(l, top + 14), text).draw(&mut cv);
         let _ = Text::new(&p.y_label, Point::new(l, top + 28), grey).draw(&mut cv);
-        let _ = Text::with_alignment(&p.x_label, Point::new((l + r) / 2, b + 30), grey, Alignment::Center).draw(&mut cv);
+        let _ = Text::with_alignment(
+            &p.x_label,
+            Point::new((l + r) / 2, b + 30),
+            grey,
+            Alignment::Center,
+        )
+        .draw(&mut cv);
         // Series, clipped to the axes box, then the legend.
         for s in &p.series {
             let style = PrimitiveStyle::with_stroke(rgb(s.color), s.width.max(1));
@@ -204,8 +228,11 @@ fn encode_png(cv: &Canvas) -> Result<Vec<u8>, PlotError> {
         let mut enc = png::Encoder::new(&mut buf, cv.w, cv.h);
         enc.set_color(png::ColorType::Rgb);
         enc.set_depth(png::BitDepth::Eight);
-        let mut w = enc.write_header().map_err(|e| PlotError::Png(e.to_string()))?;
-        w.write_image_data(&cv.px).map_err(|e| PlotError::Png(e.to_string()))?;
+        let mut w = enc
+            .write_header()
+            .map_err(|e| PlotError::Png(e.to_string()))?;
+        w.write_image_data(&cv.px)
+            .map_err(|e| PlotError::Png(e.to_string()))?;
     }
     Ok(buf)
 }
@@ -246,7 +273,9 @@ mod tests {
     }
 
     fn fnv(b: &[u8]) -> u64 {
-        b.iter().fold(0xCBF2_9CE4_8422_2325u64, |h, &x| (h ^ x as u64).wrapping_mul(0x100_0000_01B3))
+        b.iter().fold(0xCBF2_9CE4_8422_2325u64, |h, &x| {
+            (h ^ x as u64).wrapping_mul(0x100_0000_01B3)
+        })
     }
 
     #[test]
@@ -258,9 +287,16 @@ mod tests {
         let golden = include_str!("../tests/golden/demo.fnv").trim();
         let got = format!("{:016x}", fnv(&a));
         if std::env::var_os("MOCOMP_BLESS").is_some() {
-            std::fs::write(concat!(env!("CARGO_MANIFEST_DIR"), "/tests/golden/demo.fnv"), &got).unwrap();
+            std::fs::write(
+                concat!(env!("CARGO_MANIFEST_DIR"), "/tests/golden/demo.fnv"),
+                &got,
+            )
+            .unwrap();
         } else {
-            assert_eq!(got, golden, "figure drifted; rerun with MOCOMP_BLESS=1 if intended");
+            assert_eq!(
+                got, golden,
+                "figure drifted; rerun with MOCOMP_BLESS=1 if intended"
+            );
         }
     }
 

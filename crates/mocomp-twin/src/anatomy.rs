@@ -90,7 +90,9 @@ impl AnatomySpec {
             }
         }
         if self.vessels[0] > self.vessels[1] {
-            return Err(TwinError::Config("anatomy.vessels must be [min, max]".into()));
+            return Err(TwinError::Config(
+                "anatomy.vessels must be [min, max]".into(),
+            ));
         }
         Ok(())
     }
@@ -181,7 +183,11 @@ impl Eye {
                 )
             })
             .collect();
-        let thick_var = (rng.range(0.0, 0.08), rng.range(1500.0, 6000.0), rng.range(0.0, 6.3));
+        let thick_var = (
+            rng.range(0.0, 0.08),
+            rng.range(1500.0, 6000.0),
+            rng.range(0.0, 6.3),
+        );
         let ilm_rest_um = (0..g.n_bscans)
             .map(|b| {
                 let y = g.y_um(b) - yc;
@@ -197,7 +203,10 @@ impl Eye {
         let thickness_um = (0..n)
             .map(|c| {
                 let x = g.x_um(c as f64) - xc;
-                thick0 * (1.0 + thick_var.0 * (std::f64::consts::TAU * x / thick_var.1 + thick_var.2).sin())
+                thick0
+                    * (1.0
+                        + thick_var.0
+                            * (std::f64::consts::TAU * x / thick_var.1 + thick_var.2).sin())
             })
             .collect();
         let appearance = Appearance {
@@ -288,6 +297,10 @@ mod tests {
             ilm_center_row: [300.0, 100.0],
             ..Default::default()
         };
-        assert!(spec.validate().unwrap_err().to_string().contains("ilm_center_row"));
+        assert!(spec
+            .validate()
+            .unwrap_err()
+            .to_string()
+            .contains("ilm_center_row"));
     }
 }

@@ -57,7 +57,9 @@ impl MotionSpec {
     /// Checks ranges; names the offending field.
     pub fn validate(&self) -> Result<(), TwinError> {
         let bad = |f: &str, v: f64, need: &str| {
-            Err(TwinError::Config(format!("motion.{f} must be {need} (got {v})")))
+            Err(TwinError::Config(format!(
+                "motion.{f} must be {need} (got {v})"
+            )))
         };
         match self {
             MotionSpec::Sinusoid {
@@ -118,12 +120,17 @@ impl MotionSpec {
                     ));
                 }
                 for (i, w) in samples.windows(2).enumerate() {
-                    if !(w[0].0.is_finite() && w[0].1.is_finite() && w[1].1.is_finite()) {
+                    if !(w[0].0.is_finite()
+                        && w[0].1.is_finite()
+                        && w[1].0.is_finite()
+                        && w[1].1.is_finite())
+                    {
                         return Err(TwinError::Config(format!(
                             "motion.samples[{i}]: non-finite value"
                         )));
                     }
-                    if !(w[1].0 > w[0].0) {
+                    if w[1].0 <= w[0].0 {
+                        // (values are finite: checked above)
                         return Err(TwinError::Config(format!(
                             "motion.samples[{}]: time {} s is not after {} s",
                             i + 1,
@@ -390,7 +397,10 @@ mod tests {
             hi = hi.max(a.z_um(t));
         }
         let half_pp = 0.5 * (hi - lo);
-        assert!(half_pp > 50.0 && half_pp < 130.0, "half peak-to-peak {half_pp}");
+        assert!(
+            half_pp > 50.0 && half_pp < 130.0,
+            "half peak-to-peak {half_pp}"
+        );
     }
 
     #[test]

@@ -2,8 +2,8 @@
 //! true geometry at the instant it is acquired.
 //!
 //! Image model (log-compressed display, 8-bit, as the authors' dataset):
-//! `grey = clamp(floor + layer(t) - attenuation * depth_in_tissue - rolloff
-//! - vessel_shadow + speckle)`, with `t` the relative depth between ILM (0)
+//! `grey = clamp(floor + layer(t) - attenuation * depth_in_tissue -
+//! rolloff - vessel_shadow + speckle)`, with `t` the relative depth between ILM (0)
 //! and RPE (1), and `speckle` the log of fully developed speckle intensity
 //! (exponential intensity -> ~5.6 dB SD) with a grain of ~2 rows x ~2 A-scans,
 //! scaled by the display gain (grey levels per dB). The metal needle is a
@@ -35,7 +35,8 @@ impl NeedlePose {
     /// `None` right of the tip.
     #[inline]
     pub fn top_z_um(&self, x_um: f64) -> Option<f64> {
-        (x_um <= self.tip_x_um).then(|| self.tip_z_um - (self.tip_x_um - x_um) / self.tan_from_vertical)
+        (x_um <= self.tip_x_um)
+            .then(|| self.tip_z_um - (self.tip_x_um - x_um) / self.tan_from_vertical)
     }
 }
 
@@ -109,7 +110,11 @@ fn layer_level(t: f32) -> f32 {
     for w in L.windows(2) {
         let ((t0, a), (t1, b)) = (w[0], w[1]);
         if t >= t0 && t < t1 {
-            v = if t1 > t0 { a + (b - a) * (t - t0) / (t1 - t0) } else { b };
+            v = if t1 > t0 {
+                a + (b - a) * (t - t0) / (t1 - t0)
+            } else {
+                b
+            };
         }
     }
     if t >= 3.0 {
@@ -139,7 +144,9 @@ impl Renderer {
                 kernel
                     .iter()
                     .enumerate()
-                    .map(|(k, w)| w * raw[(i + k as isize - half).clamp(0, LUT_N as isize - 1) as usize])
+                    .map(|(k, w)| {
+                        w * raw[(i + k as isize - half).clamp(0, LUT_N as isize - 1) as usize]
+                    })
                     .sum::<f32>()
                     / ksum
                     + app.floor
@@ -180,11 +187,16 @@ impl Renderer {
         let floor = self.app.floor;
         let att_per_row = self.app.attenuation_per_um * g.um_per_row as f32;
         let roll_per_row = self.app.rolloff / rows as f32;
+        // Several per-column arrays are read at `c`: an index loop is clearest.
+        #[allow(clippy::needless_range_loop)]
         for c in 0..g.a_scans {
             let x = g.x_um(c as f64);
             let il = (s.ilm_um[c] * inv_row) as f32;
             let rp = (s.rpe_um[c] * inv_row) as f32;
-            let ntop = s.needle.and_then(|n| n.top_z_um(x)).map(|z| (z * inv_row) as f32);
+            let ntop = s
+                .needle
+                .and_then(|n| n.top_z_um(x))
+                .map(|z| (z * inv_row) as f32);
             // Rows at and below the needle top are shadowed (opaque metal).
             let shadow_from = ntop.map_or(rows, |n| n.max(0.0).ceil() as usize).min(rows);
             // Labels.
@@ -209,14 +221,19 @@ impl Renderer {
                 continue;
             };
             let tcol = (c + col_off) % TILE_COLS;
-            let sp = &self.tile[tcol * self.tile_rows + row_off..tcol * self.tile_rows + row_off + rows];
+            let sp =
+                &self.tile[tcol * self.tile_rows + row_off..tcol * self.tile_rows + row_off + rows];
             let out = img.a_scan_mut(c);
             let inv_thick = 1.0 / (rp - il).max(1.0);
             let vshadow = shadow_per_col[c];
             let tissue_start = ((il + T0 / inv_thick).floor().max(0.0) as usize).min(shadow_from);
             let tissue_end = ((il + T1 / inv_thick).ceil().max(0.0) as usize).min(shadow_from);
             // Vitreous above the tissue: noise floor only (integer, vectorises).
-            for ((o, &b), &n) in out[..tissue_start].iter_mut().zip(&self.floor_row[..tissue_start]).zip(&sp[..tissue_start]) {
+            for ((o, &b), &n) in out[..tissue_start]
+                .iter_mut()
+                .zip(&self.floor_row[..tissue_start])
+                .zip(&sp[..tissue_start])
+            {
                 *o = (b + n as i16).clamp(0, 255) as u8;
             }
             for r in tissue_start..tissue_end {
@@ -317,10 +334,22 @@ mod tests {
         };
         let mut img = BScan::zeros(g.a_scans, g.rows);
         let mut lab = LabelMap::zeros(g.a_scans, g.rows);
-        r.render(&s, &vec![0.0; g.a_scans], &mut rng, Some(&mut img), &mut lab);
+        r.render(
+            &s,
+            &vec![0.0; g.a_scans],
+            &mut rng,
+            Some(&mut img),
+            &mut lab,
+        );
         let c = 800; // right of the tip
-        assert_eq!(lab.top_row(c, Label::Ilm), Some((800.0 / g.um_per_row).ceil() as usize));
-        assert_eq!(lab.top_row(c, Label::Rpe), Some((1260.0 / g.um_per_row).ceil() as usize));
+        assert_eq!(
+            lab.top_row(c, Label::Ilm),
+            Some((800.0 / g.um_per_row).ceil() as usize)
+        );
+        assert_eq!(
+            lab.top_row(c, Label::Rpe),
+            Some((1260.0 / g.um_per_row).ceil() as usize)
+        );
         assert_eq!(lab.top_row(c, Label::Needle), None);
         // The tip column shows the needle and hides the retina below it.
         let tc = 399;

@@ -55,7 +55,11 @@ impl RobotSpec {
             ("latency_s", self.latency_s, false),
             ("tau_s", self.tau_s, true),
             ("accel_max_mm_per_s2", self.accel_max_mm_per_s2, true),
-            ("low_speed_deficit_um_per_s", self.low_speed_deficit_um_per_s, false),
+            (
+                "low_speed_deficit_um_per_s",
+                self.low_speed_deficit_um_per_s,
+                false,
+            ),
             ("meas_noise_um", self.meas_noise_um, false),
             ("meas_resolution_um", self.meas_resolution_um, false),
             ("speed_max_mm_per_s", self.speed_max_mm_per_s, true),
@@ -95,9 +99,14 @@ impl Axis {
     /// Queues a velocity command sent at `t_s`; it takes effect after the
     /// latency. Non-finite commands are replaced by zero (the safe state).
     pub fn command(&mut self, t_s: f64, v_um_per_s: f64) {
-        let v = if v_um_per_s.is_finite() { v_um_per_s } else { 0.0 };
+        let v = if v_um_per_s.is_finite() {
+            v_um_per_s
+        } else {
+            0.0
+        };
         let vmax = self.spec.speed_max_mm_per_s * 1000.0;
-        self.pending.push_back((t_s + self.spec.latency_s, v.clamp(-vmax, vmax)));
+        self.pending
+            .push_back((t_s + self.spec.latency_s, v.clamp(-vmax, vmax)));
     }
     /// Advances the dynamics from `t_s` by `dt_s`.
     pub fn step(&mut self, t_s: f64, dt_s: f64) {

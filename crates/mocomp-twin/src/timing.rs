@@ -72,14 +72,22 @@ impl TimingSpec {
                 return e(format!("{f} must be in 0..=1 (got {v})"));
             }
         }
-        for (f, v) in [("slow_frame_prob", self.slow_frame_prob), ("stall_prob", self.stall_prob)] {
+        for (f, v) in [
+            ("slow_frame_prob", self.slow_frame_prob),
+            ("stall_prob", self.stall_prob),
+        ] {
             if !(v.is_finite() && (0.0..=1.0).contains(&v)) {
                 return e(format!("{f} must be a probability in 0..=1 (got {v})"));
             }
         }
-        for (f, p) in [("slow_frame_factor", self.slow_frame_factor), ("stall_s", self.stall_s)] {
+        for (f, p) in [
+            ("slow_frame_factor", self.slow_frame_factor),
+            ("stall_s", self.stall_s),
+        ] {
             if !(p.iter().all(|v| v.is_finite() && *v >= 0.0) && p[0] <= p[1]) {
-                return e(format!("{f} must be an ordered pair of values >= 0 (got {p:?})"));
+                return e(format!(
+                    "{f} must be an ordered pair of values >= 0 (got {p:?})"
+                ));
             }
         }
         if self.frame_period_s < n_bscans as f64 * self.bscan_s {
@@ -130,7 +138,11 @@ mod tests {
             frame_period_s: 0.05,
             ..Default::default()
         };
-        assert!(t.validate(5).unwrap_err().to_string().contains("frame_period_s"));
+        assert!(t
+            .validate(5)
+            .unwrap_err()
+            .to_string()
+            .contains("frame_period_s"));
         let t = TimingSpec {
             stall_prob: 2.0,
             ..Default::default()

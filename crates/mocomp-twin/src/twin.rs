@@ -91,7 +91,9 @@ impl TwinSpec {
         self.timing.validate(self.geometry.n_bscans)?;
         self.robot.validate()?;
         let n = &self.needle;
-        let ok_pair = |p: [f64; 2], lo: f64, hi: f64| p.iter().all(|v| v.is_finite() && *v >= lo && *v <= hi) && p[0] <= p[1];
+        let ok_pair = |p: [f64; 2], lo: f64, hi: f64| {
+            p.iter().all(|v| v.is_finite() && *v >= lo && *v <= hi) && p[0] <= p[1]
+        };
         if !ok_pair(n.angle_px_deg, 1.0, 80.0) {
             return Err(TwinError::Config(format!(
                 "needle.angle_px_deg must be an ordered pair in 1..=80 (got {:?})",
@@ -339,7 +341,11 @@ impl Twin {
         let ilm = self.ilm_at(n.tip_x_um, self.t_s) + self.tether_um;
         let ts = &self.spec.tissue;
         if self.inside {
-            let k = if d_rel < 0.0 { ts.k_withdraw } else { ts.k_push };
+            let k = if d_rel < 0.0 {
+                ts.k_withdraw
+            } else {
+                ts.k_push
+            };
             self.tether_um += k * d_rel - self.tether_um * DT_S / ts.relax_inserted_s;
             if n.tip_z_um < ilm {
                 self.inside = false;
@@ -355,7 +361,10 @@ impl Twin {
         while self.next_b < self.g.n_bscans
             && self.frame_start_s + (self.next_b as f64 + 0.5) * tb <= self.t_s
         {
-            self.snapshot(self.next_b, self.frame_start_s + (self.next_b as f64 + 0.5) * tb);
+            self.snapshot(
+                self.next_b,
+                self.frame_start_s + (self.next_b as f64 + 0.5) * tb,
+            );
             self.next_b += 1;
         }
         if self.next_b == self.g.n_bscans
@@ -381,7 +390,11 @@ impl Twin {
             let dt = (c as f64 / (g.a_scans - 1) as f64 - 0.5) * tb;
             let x = g.x_um(c as f64);
             let dx = x - needle.tip_x_um;
-            let w = if drag != 0.0 { (-dx * dx * inv2s2).exp() } else { 0.0 };
+            let w = if drag != 0.0 {
+                (-dx * dx * inv2s2).exp()
+            } else {
+                0.0
+            };
             let ilm = self.eye.ilm_rest_um(b, c) + s0 + v0 * dt + drag * w;
             snap.ilm_um[c] = ilm;
             snap.rpe_um[c] = ilm + self.eye.thickness_um(c) - 0.5 * drag * w;
@@ -418,7 +431,13 @@ impl Twin {
             .zip(snaps.iter())
             .enumerate()
             .collect();
-        let work = |(b, ((img, lab), snap)): (usize, ((&mut mocomp_core::BScan, &mut mocomp_core::LabelMap), &Snapshot))| {
+        let work = |(b, ((img, lab), snap)): (
+            usize,
+            (
+                (&mut mocomp_core::BScan, &mut mocomp_core::LabelMap),
+                &Snapshot,
+            ),
+        )| {
             let mut rng = Rng::new(seed ^ (seq.wrapping_mul(0x9E37_79B9) << 8) ^ b as u64 ^ 0x5EED);
             let s = SurfacesUm {
                 ilm_um: &snap.ilm_um,
@@ -431,7 +450,10 @@ impl Twin {
         self.ready = Some(out);
         self.seq += 1;
         self.frame_start_s += self.frame_period_s;
-        self.frame_period_s = self.spec.timing.draw_period(g.n_bscans, &mut self.rng_timing);
+        self.frame_period_s = self
+            .spec
+            .timing
+            .draw_period(g.n_bscans, &mut self.rng_timing);
         self.next_b = 0;
     }
 
@@ -554,7 +576,14 @@ mod tests {
         let mut t = twin(4, false);
         t.place_tip_above_ilm(-150.0);
         // Pull the needle up fast relative to the tissue: the tissue follows.
-        t.command(0.0, TipVelocity { vx_mm_per_s: 0.0, vz_mm_per_s: -0.2 }).unwrap();
+        t.command(
+            0.0,
+            TipVelocity {
+                vx_mm_per_s: 0.0,
+                vz_mm_per_s: -0.2,
+            },
+        )
+        .unwrap();
         t.advance_to(0.3);
         assert!(t.truth().tether_um < -5.0, "{}", t.truth().tether_um);
     }
