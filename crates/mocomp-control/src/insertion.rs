@@ -103,6 +103,7 @@ mod tests {
             ilm_under_tip_um: None,
             rpe_under_tip_um: None,
             relative_depth: d,
+            retina: mocomp_perception::RetinaObservation::EMPTY,
         }
     }
     #[test]

@@ -1,11 +1,19 @@
 //! Controllers: from a B5-scan measurement (and the robot's measured pose) to
 //! a tip velocity. Pure algorithms: time arrives as an argument.
 
+mod estimator;
 mod insertion;
+mod kalman;
 mod paper;
+mod predictive;
+mod supervisor;
 
+pub use estimator::{EstimatorParams, RetinaEstimator, ScanUpdate};
 pub use insertion::{InsertionController, InsertionParams, InsertionState};
+pub use kalman::{Kalman, ProcessModel, Update};
 pub use paper::{PaperController, PaperParams};
+pub use predictive::{PredictiveController, PredictiveParams};
+pub use supervisor::{Reason, Supervisor, SupervisorParams};
 
 use mocomp_core::{TipPosition, TipVelocity};
 use mocomp_perception::ScanMeasurement;
@@ -33,6 +41,30 @@ pub trait Controller: Send {
     ) -> TipVelocity;
     /// Forgets all history (a new trial).
     fn reset(&mut self);
+    /// Sees a processed scan while another controller (the insertion)
+    /// drives, so that estimators stay warm. Default: ignore it.
+    fn observe(&mut self, _now_s: f64, _m: &ScanMeasurement, _robot: Option<TipPosition>) {}
+    /// Called at the robot command rate between scans; `None` keeps the
+    /// last command (the paper's controller only acts per scan).
+    fn on_tick(&mut self, _now_s: f64, _robot: Option<TipPosition>) -> Option<TipVelocity> {
+        None
+    }
+    /// Compensation (re)starts now: the current tip-to-retina distance
+    /// becomes the reference. `m` is the scan that triggered the switch
+    /// (already passed to [`Controller::observe`]). Default: forget history
+    /// and take `m` as the first reference scan, as the paper's rule does.
+    fn anchor(&mut self, now_s: f64, m: &ScanMeasurement, robot: Option<TipPosition>) {
+        self.reset();
+        let _ = self.on_scan(now_s, m, robot);
+    }
+    /// Predicted retinal velocity (um/s, downward positive) at the moment a
+    /// command sent now takes effect, for feedforward during insertion.
+    fn retina_velocity_um_per_s(&self, _now_s: f64) -> Option<f64> {
+        None
+    }
+    /// The command actually sent to the robot (after the supervisor), so
+    /// that dead reckoning uses what the robot was told.
+    fn sent(&mut self, _v: TipVelocity) {}
 }
 
 pub(crate) fn check(name: &str, v: f64, lo: f64, hi: f64) -> Result<(), ControlError> {

@@ -102,6 +102,7 @@ mod tests {
             ilm_under_tip_um: None,
             rpe_under_tip_um: None,
             relative_depth: None,
+            retina: mocomp_perception::RetinaObservation::EMPTY,
         }
     }
 

@@ -170,6 +170,7 @@ pub fn run(
     let mut periods: Vec<f64> = Vec::new();
     let mut periods_p95: Vec<f64> = Vec::new();
     let mut period_max = 0.0f64;
+    let mut simulated_s = 0.0f64;
     for trial in 0..n_trials {
         let seed = if n_trials == 1 {
             cfg.seed
@@ -183,6 +184,9 @@ pub fn run(
         })?;
         // Errors of this trial.
         let samples = &out.samples[first_sample..];
+        if let (Some(a), Some(b)) = (samples.first(), samples.last()) {
+            simulated_s += b.t_s - a.t_s;
+        }
         let window: Vec<&Sample> = match cfg.task {
             TaskConfig::HoldDistance { .. } => samples.iter().collect(),
             TaskConfig::Injection { .. } => samples
@@ -244,9 +248,7 @@ pub fn run(
         .iter()
         .filter(|s| s.m.ilm_median_um.is_none())
         .count();
-    m.simulated_s = round6(out.samples.last().map_or(0.0, |_| {
-        out.samples.len() as f64 * cfg.output.sample_period_s
-    }));
+    m.simulated_s = round6(simulated_s);
     if let TaskConfig::Injection { .. } = cfg.task {
         let t = &out.trials;
         m.injections = Some(t.len());
@@ -392,7 +394,7 @@ fn run_trial(
                 .segment(&scan, &mut labels)
                 .map_err(|e| ExperimentError::Runtime(e.to_string()))?;
             surfaces.extract(&labels);
-            let m = analyzer.analyze(&surfaces, scan.seq, scan.t_mid_s());
+            let m = analyzer.analyze_timed(&surfaces, scan.seq, scan.t_mid_s(), &scan.t_bscan_s);
             let done = pipeline_free_s.max(t) + twin.draw_processing_s();
             pipeline_free_s = done;
             pending.push_back((done, m, scan.t_start_s, scan.t_end_s));

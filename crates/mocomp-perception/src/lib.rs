@@ -5,10 +5,12 @@
 mod classical;
 mod oracle;
 mod surfaces;
+mod tracker;
 
 pub use classical::{ClassicalParams, ClassicalSegmenter};
 pub use oracle::OracleSegmenter;
 pub use surfaces::{ScanMeasurement, SurfaceAnalyzer, Surfaces, TipEstimate};
+pub use tracker::{RetinaObservation, RetinaTracker, TrackerParams, MAX_BSCANS};
 
 use mocomp_core::{B5Scan, LabelMap};
 use thiserror::Error;

@@ -8,6 +8,7 @@
 //! gap-filled (here: linear interpolation along each B-scan) to read the
 //! layers under the tip, which the needle's shadow hides.
 
+use crate::tracker::{RetinaObservation, RetinaTracker, TrackerParams};
 use mocomp_core::{median_in_place, Label, LabelMap, Rng, ScanGeometry};
 
 /// Top-surface rows per B-scan and A-scan (`-1` where the class is absent).
@@ -91,6 +92,9 @@ pub struct ScanMeasurement {
     pub rpe_under_tip_um: Option<f64>,
     /// (z_tip - z_ILM) / (z_RPE - z_ILM) under the tip: 0 ILM, 1 RPE.
     pub relative_depth: Option<f64>,
+    /// Per-B-scan retinal displacement by template registration, at each
+    /// B-scan's own acquisition time (what the predictive controller uses).
+    pub retina: RetinaObservation,
 }
 
 impl ScanMeasurement {
@@ -112,6 +116,7 @@ pub struct SurfaceAnalyzer {
     zs: Vec<f64>,
     pts: Vec<(f64, f64, usize)>,
     inl: Vec<bool>,
+    tracker: RetinaTracker,
 }
 
 impl SurfaceAnalyzer {
@@ -123,12 +128,29 @@ impl SurfaceAnalyzer {
             zs: Vec::with_capacity(g.n_bscans * g.a_scans),
             pts: Vec::with_capacity(g.n_bscans * g.a_scans),
             inl: Vec::with_capacity(g.n_bscans * g.a_scans),
+            tracker: RetinaTracker::new(g, TrackerParams::default()),
         }
     }
 
-    /// Measures one B5-scan's surfaces.
+    /// Measures one B5-scan's surfaces, all B-scans taken as acquired at
+    /// `t_mid_s` (use [`SurfaceAnalyzer::analyze_timed`] when the B-scan
+    /// times are known).
     pub fn analyze(&mut self, s: &Surfaces, seq: u64, t_mid_s: f64) -> ScanMeasurement {
+        let t = [t_mid_s; crate::MAX_BSCANS];
+        self.analyze_timed(s, seq, t_mid_s, &t[..s.n_bscans.min(crate::MAX_BSCANS)])
+    }
+
+    /// Measures one B5-scan's surfaces; `t_bscan_s[b]` is the mid-acquisition
+    /// time of B-scan `b`.
+    pub fn analyze_timed(
+        &mut self,
+        s: &Surfaces,
+        seq: u64,
+        t_mid_s: f64,
+        t_bscan_s: &[f64],
+    ) -> ScanMeasurement {
         let g = self.g;
+        let retina = self.tracker.observe(&s.ilm, t_bscan_s);
         let total = (s.n_bscans * s.a_scans).max(1) as f64;
         self.zs.clear();
         self.zs
@@ -160,6 +182,7 @@ impl SurfaceAnalyzer {
             ilm_under_tip_um: ilm_t,
             rpe_under_tip_um: rpe_t,
             relative_depth: rel,
+            retina,
         }
     }
 

@@ -41,6 +41,24 @@ pub struct AnatomySpec {
     pub undulation_um: f64,
     /// Number of retinal vessels (each casts a shadow), range.
     pub vessels: [usize; 2],
+    /// Vessel width range, um (retinal arterioles/venules near the disc:
+    /// tens of um).
+    pub vessel_width_um: [f64; 2],
+    /// Grey levels a vessel removes beneath it, range.
+    pub vessel_shadow_grey: [f64; 2],
+    /// Noise-floor (vitreous) mean grey level, range (calibrated against
+    /// the authors' 8-bit JPEG B-scans: dark but not black vitreous).
+    pub floor_grey: [f64; 2],
+    /// Multiplier of all layer contrasts, range (session-to-session gain).
+    pub contrast: [f64; 2],
+    /// Display gain of the log-speckle, grey levels per dB, range
+    /// (fully developed speckle has ~5.6 dB SD in log display).
+    pub speckle_gain_grey_per_db: [f64; 2],
+    /// Signal attenuation with depth in tissue, grey levels per um, range.
+    pub attenuation_grey_per_um: [f64; 2],
+    /// Spectral-domain sensitivity roll-off over the full depth, grey
+    /// levels, range.
+    pub rolloff_grey: [f64; 2],
 }
 
 impl Default for AnatomySpec {
@@ -56,6 +74,13 @@ impl Default for AnatomySpec {
             thickness_range_um: [350.0, 580.0],
             undulation_um: 6.0,
             vessels: [0, 3],
+            vessel_width_um: [30.0, 90.0],
+            vessel_shadow_grey: [15.0, 45.0],
+            floor_grey: [18.0, 34.0],
+            contrast: [0.75, 1.15],
+            speckle_gain_grey_per_db: [4.0, 5.5],
+            attenuation_grey_per_um: [0.03, 0.08],
+            rolloff_grey: [5.0, 25.0],
         }
     }
 }
@@ -75,6 +100,23 @@ impl AnatomySpec {
         pair("ilm_center_row", self.ilm_center_row, 0.0)?;
         pair("eye_radius_mm", self.eye_radius_mm, 1.0)?;
         pair("thickness_range_um", self.thickness_range_um, 50.0)?;
+        pair("vessel_width_um", self.vessel_width_um, 0.0)?;
+        pair("vessel_shadow_grey", self.vessel_shadow_grey, 0.0)?;
+        pair("floor_grey", self.floor_grey, 0.0)?;
+        pair("contrast", self.contrast, 0.0)?;
+        pair(
+            "speckle_gain_grey_per_db",
+            self.speckle_gain_grey_per_db,
+            0.0,
+        )?;
+        pair("attenuation_grey_per_um", self.attenuation_grey_per_um, 0.0)?;
+        pair("rolloff_grey", self.rolloff_grey, 0.0)?;
+        if self.floor_grey[1] > 200.0 || self.contrast[1] > 4.0 {
+            return Err(TwinError::Config(
+                "anatomy.floor_grey must stay <= 200 and anatomy.contrast <= 4 (8-bit display)"
+                    .into(),
+            ));
+        }
         for (f, v) in [
             ("tilt_sd_rows_per_col", self.tilt_sd_rows_per_col),
             ("tilt_max_rows_per_col", self.tilt_max_rows_per_col),
@@ -210,18 +252,24 @@ impl Eye {
             })
             .collect();
         let appearance = Appearance {
-            floor: rng.range(18.0, 34.0) as f32,
-            contrast: rng.range(0.75, 1.15) as f32,
-            speckle_gain: rng.range(4.0, 5.5) as f32,
-            attenuation_per_um: rng.range(0.03, 0.08) as f32,
-            rolloff: rng.range(5.0, 25.0) as f32,
+            floor: rng.range(spec.floor_grey[0], spec.floor_grey[1]) as f32,
+            contrast: rng.range(spec.contrast[0], spec.contrast[1]) as f32,
+            speckle_gain: rng.range(
+                spec.speckle_gain_grey_per_db[0],
+                spec.speckle_gain_grey_per_db[1],
+            ) as f32,
+            attenuation_per_um: rng.range(
+                spec.attenuation_grey_per_um[0],
+                spec.attenuation_grey_per_um[1],
+            ) as f32,
+            rolloff: rng.range(spec.rolloff_grey[0], spec.rolloff_grey[1]) as f32,
         };
         let nv = spec.vessels[0] + rng.below(spec.vessels[1] - spec.vessels[0] + 1);
         let vessels: Vec<Vessel> = (0..nv)
             .map(|_| Vessel {
                 x_um: rng.range(0.0, g.width_um()),
-                width_um: rng.range(30.0, 90.0),
-                shadow: rng.range(15.0, 45.0) as f32,
+                width_um: rng.range(spec.vessel_width_um[0], spec.vessel_width_um[1]),
+                shadow: rng.range(spec.vessel_shadow_grey[0], spec.vessel_shadow_grey[1]) as f32,
             })
             .collect();
         let shadow_per_col = (0..n)

@@ -1,0 +1,307 @@
+//! The predictive, drift-free controller.
+//!
+//! - **Measure** the retina's displacement per B-scan by template
+//!   registration (perception's `RetinaTracker`): anchored to the first
+//!   scans, so it cannot drift, and sub-row precise.
+//! - **Estimate and predict** it with [`RetinaEstimator`] to the instant the
+//!   command takes effect (`now + horizon_s`: robot latency and response), so
+//!   the phase lag of the paper's scan-to-scan rule disappears; wrongly
+//!   segmented scans are gated out.
+//! - **Anchor**: when compensation starts, the offset `K = r - z_robot`
+//!   between the retina's displacement and the robot's measured tip depth is
+//!   recorded; the goal is `z_robot(t) = r(t) - K`, i.e. the tip-to-retina
+//!   distance at the start. Both terms are absolute (OCT frame, encoders), so
+//!   the loop has no integrator of its own errors: no drift.
+//! - **Command** at the robot rate (not only per scan), fusing the encoder
+//!   between scans: `v = v_retina(t+h) + kp e + ki integral(e)` with
+//!   `e = (r(t+h) - K) - (z_robot + v_last h)`, then speed and acceleration
+//!   limits. The integral removes the robot's low-speed deficit (friction:
+//!   it moves slower than commanded at low speed), which a pure feedforward
+//!   would leave as a tracking error.
+//! - Optionally, a slow outer loop moves `K` so that the OCT-measured tip
+//!   distance (or, once inserted, the relative depth) returns to its value at
+//!   the start, closing the loop on what the OCT sees if the robot-to-OCT
+//!   registration drifts.
+
+use crate::estimator::{EstimatorParams, RetinaEstimator};
+use crate::{check, ControlError, Controller};
+use mocomp_core::{TipPosition, TipVelocity, UM_PER_MM};
+use mocomp_perception::ScanMeasurement;
+
+/// Parameters of the predictive controller.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct PredictiveParams {
+    pub estimator: EstimatorParams,
+    /// Proportional gain on the predicted position error, 1/s.
+    pub kp_per_s: f64,
+    /// Integral gain, 1/s^2.
+    pub ki_per_s2: f64,
+    /// Clamp of the integral term's velocity, um/s.
+    pub integral_max_um_per_s: f64,
+    /// Command-to-effect horizon (robot latency + response), s.
+    pub horizon_s: f64,
+    /// Speed limit, mm/s.
+    pub speed_max_mm_per_s: f64,
+    /// Acceleration limit, mm/s^2.
+    pub accel_max_mm_per_s2: f64,
+    /// Stop (zero velocity) when the newest retina sample is older, s.
+    pub coast_max_s: f64,
+    /// Dead-reckon the robot position without encoder readings for at most
+    /// this long, s.
+    pub dead_reckon_max_s: f64,
+    /// Rate of the outer loop on the OCT-measured distance, 1/s (0: off).
+    pub image_correction_per_s: f64,
+}
+
+impl Default for PredictiveParams {
+    fn default() -> Self {
+        Self {
+            estimator: EstimatorParams::default(),
+            kp_per_s: 8.0,
+            ki_per_s2: 10.0,
+            integral_max_um_per_s: 20.0,
+            horizon_s: 0.05,
+            speed_max_mm_per_s: 1.0,
+            accel_max_mm_per_s2: 4.0,
+            coast_max_s: 0.4,
+            dead_reckon_max_s: 0.2,
+            image_correction_per_s: 0.0,
+        }
+    }
+}
+
+impl PredictiveParams {
+    /// Checks ranges; names the offending field.
+    pub fn validate(&self) -> Result<(), ControlError> {
+        self.estimator.validate()?;
+        check("controller.kp_per_s", self.kp_per_s, 0.0, 200.0)?;
+        check("controller.ki_per_s2", self.ki_per_s2, 0.0, 1e4)?;
+        check(
+            "controller.integral_max_um_per_s",
+            self.integral_max_um_per_s,
+            0.0,
+            1e4,
+        )?;
+        check("controller.horizon_s", self.horizon_s, 0.0, 2.0)?;
+        check(
+            "controller.speed_max_mm_per_s",
+            self.speed_max_mm_per_s,
+            1e-6,
+            10.0,
+        )?;
+        check(
+            "controller.accel_max_mm_per_s2",
+            self.accel_max_mm_per_s2,
+            1e-6,
+            1e3,
+        )?;
+        check("controller.coast_max_s", self.coast_max_s, 0.0, 10.0)?;
+        check(
+            "controller.dead_reckon_max_s",
+            self.dead_reckon_max_s,
+            0.0,
+            10.0,
+        )?;
+        check(
+            "controller.image_correction_per_s",
+            self.image_correction_per_s,
+            0.0,
+            10.0,
+        )
+    }
+}
+
+/// The predictive controller (see the module docs).
+pub struct PredictiveController {
+    p: PredictiveParams,
+    est: RetinaEstimator,
+    /// Anchor `K = r - z_robot` (um), set when compensation starts.
+    anchor_um: Option<f64>,
+    /// Reference of the outer loop: OCT distance or relative depth at start.
+    outer_ref: Option<OuterRef>,
+    integral_um: f64,
+    last_robot: Option<TipPosition>,
+    last_cmd_um_per_s: f64,
+    last_t_s: f64,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq)]
+enum OuterRef {
+    /// Tip-to-ILM distance (um) measured by the OCT.
+    Distance(f64),
+    /// Relative depth (0 ILM, 1 RPE) measured by the OCT.
+    RelativeDepth(f64),
+}
+
+impl PredictiveController {
+    /// A controller; rejects bad parameters with a message naming them.
+    pub fn new(p: PredictiveParams) -> Result<Self, ControlError> {
+        p.validate()?;
+        Ok(Self {
+            p,
+            est: RetinaEstimator::new(p.estimator)?,
+            anchor_um: None,
+            outer_ref: None,
+            integral_um: 0.0,
+            last_robot: None,
+            last_cmd_um_per_s: 0.0,
+            last_t_s: f64::NAN,
+        })
+    }
+
+    /// The estimator (read-only), e.g. for logging.
+    pub fn estimator(&self) -> &RetinaEstimator {
+        &self.est
+    }
+
+    /// The robot's tip depth now: the encoder, or dead reckoning from the
+    /// last reading with the last command for a short while.
+    fn robot_z(&mut self, now_s: f64, robot: Option<TipPosition>) -> Option<f64> {
+        if let Some(r) = robot.filter(|r| r.z_um.is_finite() && r.t_s.is_finite()) {
+            self.last_robot = Some(r);
+            return Some(r.z_um + self.last_cmd_um_per_s * (now_s - r.t_s).max(0.0));
+        }
+        let r = self.last_robot?;
+        let age = now_s - r.t_s;
+        (age <= self.p.dead_reckon_max_s).then(|| r.z_um + self.last_cmd_um_per_s * age.max(0.0))
+    }
+
+    fn stop(&mut self, now_s: f64) -> TipVelocity {
+        self.last_cmd_um_per_s = 0.0;
+        self.last_t_s = now_s;
+        TipVelocity::ZERO
+    }
+
+    /// The velocity command at `now_s`.
+    fn command(&mut self, now_s: f64, robot: Option<TipPosition>) -> TipVelocity {
+        let Some(z_robot) = self.robot_z(now_s, robot) else {
+            return self.stop(now_s);
+        };
+        if !self.est.is_ready() || now_s - self.est.time_s() > self.p.coast_max_s {
+            return self.stop(now_s);
+        }
+        let h = self.p.horizon_s;
+        let (Some((r_now, _)), Some((r_h, v_h))) =
+            (self.est.predict(now_s), self.est.predict(now_s + h))
+        else {
+            return self.stop(now_s);
+        };
+        let k = *self.anchor_um.get_or_insert(r_now - z_robot);
+        let dt = if self.last_t_s.is_finite() {
+            (now_s - self.last_t_s).clamp(0.0, 0.1)
+        } else {
+            0.0
+        };
+        let z_pred = z_robot + self.last_cmd_um_per_s * h;
+        let e = (r_h - k) - z_pred;
+        if self.p.ki_per_s2 > 0.0 {
+            let lim = self.p.integral_max_um_per_s / self.p.ki_per_s2;
+            self.integral_um = (self.integral_um + e * dt).clamp(-lim, lim);
+        }
+        let mut v = v_h + self.p.kp_per_s * e + self.p.ki_per_s2 * self.integral_um;
+        let vmax = self.p.speed_max_mm_per_s * UM_PER_MM;
+        let amax = self.p.accel_max_mm_per_s2 * UM_PER_MM;
+        if dt > 0.0 {
+            let dv = amax * dt;
+            v = v.clamp(self.last_cmd_um_per_s - dv, self.last_cmd_um_per_s + dv);
+        }
+        v = v.clamp(-vmax, vmax);
+        if !v.is_finite() {
+            return self.stop(now_s);
+        }
+        self.last_cmd_um_per_s = v;
+        self.last_t_s = now_s;
+        TipVelocity {
+            vx_mm_per_s: 0.0,
+            vz_mm_per_s: v / UM_PER_MM,
+        }
+    }
+
+    /// The slow outer loop: shifts the anchor so that the OCT-measured
+    /// distance (or relative depth) returns to its reference.
+    fn outer_loop(&mut self, m: &ScanMeasurement, dt_s: f64) {
+        let rate = self.p.image_correction_per_s;
+        let (Some(k), Some(r)) = (self.anchor_um.as_mut(), self.outer_ref) else {
+            return;
+        };
+        if rate <= 0.0 || dt_s.is_nan() || dt_s <= 0.0 {
+            return;
+        }
+        // Error in um of tip depth (positive: tip too deep).
+        let err_um = match r {
+            OuterRef::Distance(d0) => m.tip_distance_um().map(|d| d0 - d),
+            OuterRef::RelativeDepth(d0) => {
+                match (m.relative_depth, m.ilm_under_tip_um, m.rpe_under_tip_um) {
+                    (Some(d), Some(i), Some(p)) => Some((d - d0) * (p - i)),
+                    _ => None,
+                }
+            }
+        };
+        if let Some(e) = err_um.filter(|e| e.is_finite()) {
+            // Too deep -> raise the goal: z_goal = r - K, so K grows.
+            *k += (rate * dt_s).min(1.0) * e.clamp(-20.0, 20.0);
+        }
+    }
+}
+
+impl Controller for PredictiveController {
+    fn name(&self) -> &'static str {
+        "predictive"
+    }
+
+    fn on_scan(
+        &mut self,
+        now_s: f64,
+        m: &ScanMeasurement,
+        robot: Option<TipPosition>,
+    ) -> TipVelocity {
+        let t_prev = self.est.time_s();
+        self.observe(now_s, m, robot);
+        if self.anchor_um.is_some() && self.outer_ref.is_none() {
+            self.outer_ref = match m.relative_depth {
+                Some(d) if d > 0.0 => Some(OuterRef::RelativeDepth(d)),
+                _ => m.tip_distance_um().map(OuterRef::Distance),
+            };
+        }
+        let dt = self.est.time_s() - t_prev;
+        self.outer_loop(m, if dt.is_finite() { dt } else { 0.0 });
+        self.command(now_s, robot)
+    }
+
+    fn observe(&mut self, _now_s: f64, m: &ScanMeasurement, _robot: Option<TipPosition>) {
+        self.est.update(&m.retina);
+    }
+
+    fn on_tick(&mut self, now_s: f64, robot: Option<TipPosition>) -> Option<TipVelocity> {
+        Some(self.command(now_s, robot))
+    }
+
+    fn anchor(&mut self, _now_s: f64, _m: &ScanMeasurement, _robot: Option<TipPosition>) {
+        self.anchor_um = None;
+        self.outer_ref = None;
+        self.integral_um = 0.0;
+    }
+
+    fn retina_velocity_um_per_s(&self, now_s: f64) -> Option<f64> {
+        if now_s - self.est.time_s() > self.p.coast_max_s {
+            return None;
+        }
+        self.est.predict(now_s + self.p.horizon_s).map(|x| x.1)
+    }
+
+    fn sent(&mut self, v: TipVelocity) {
+        if v.vz_mm_per_s.is_finite() {
+            self.last_cmd_um_per_s = v.vz_mm_per_s * UM_PER_MM;
+        }
+    }
+
+    fn reset(&mut self) {
+        self.est.reset();
+        self.anchor_um = None;
+        self.outer_ref = None;
+        self.integral_um = 0.0;
+        self.last_robot = None;
+        self.last_cmd_um_per_s = 0.0;
+        self.last_t_s = f64::NAN;
+    }
+}

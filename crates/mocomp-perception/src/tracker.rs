@@ -1,0 +1,266 @@
+//! Retinal displacement per B-scan by registration against a template.
+//!
+//! The paper tracks the median ILM row of a whole B5-scan. That signal is
+//! quantised to rows (3.3 um), mixes the 5 acquisition instants of a B5-scan,
+//! and jumps whenever the set of visible A-scans changes (the needle's
+//! shadow moves with the needle, and a tilted ILM then shifts the median).
+//! Here each B-scan is compared column by column with a template of the
+//! same B-scan's ILM: the displacement is a trimmed mean of the per-column
+//! differences around their median. Which columns are visible no longer
+//! matters, the row quantisation dithers out over hundreds of columns (the
+//! surface is tilted and curved), a minority of wrongly segmented columns is
+//! rejected by the trim, and every B-scan gives its own sample at its own
+//! acquisition time (5 samples per B5-scan instead of 1).
+//!
+//! The template is the mean of the first `template_scans` valid B-scans
+//! (displacement removed), then frozen, so the displacement stays anchored to
+//! the first scans: no drift. Columns first seen later (uncovered by the
+//! needle's shadow) are added to the template at the current displacement.
+
+use mocomp_core::{median_in_place, ScanGeometry};
+
+/// Most B-scans per B5-scan that a measurement can carry.
+pub const MAX_BSCANS: usize = 8;
+
+/// Parameters of the tracker.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct TrackerParams {
+    /// Per-column differences farther than this from their median are
+    /// dropped, rows.
+    pub trim_rows: f64,
+    /// Fewest A-scans for a B-scan's displacement to count.
+    pub min_columns: usize,
+    /// Valid scans averaged into the template before it is frozen.
+    pub template_scans: u32,
+}
+
+impl Default for TrackerParams {
+    fn default() -> Self {
+        Self {
+            trim_rows: 3.0,
+            min_columns: 60,
+            template_scans: 8,
+        }
+    }
+}
+
+/// The retina's displacement seen by one B5-scan: one sample per B-scan
+/// (um, downward positive, relative to the template; NaN where a B-scan had
+/// too few ILM columns).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct RetinaObservation {
+    /// Number of B-scans (entries used in the arrays).
+    pub n: usize,
+    /// Mid-acquisition time of each B-scan.
+    pub t_s: [f64; MAX_BSCANS],
+    /// Displacement of each B-scan's ILM.
+    pub dz_um: [f64; MAX_BSCANS],
+    /// A-scans that supported each sample.
+    pub columns: [u16; MAX_BSCANS],
+}
+
+impl RetinaObservation {
+    /// No samples.
+    pub const EMPTY: RetinaObservation = RetinaObservation {
+        n: 0,
+        t_s: [f64::NAN; MAX_BSCANS],
+        dz_um: [f64::NAN; MAX_BSCANS],
+        columns: [0; MAX_BSCANS],
+    };
+    /// The valid samples `(b_scan, t_s, dz_um, columns)`, in acquisition
+    /// order.
+    pub fn samples(&self) -> impl Iterator<Item = (usize, f64, f64, u16)> + '_ {
+        (0..self.n.min(MAX_BSCANS))
+            .filter(|&b| self.dz_um[b].is_finite() && self.t_s[b].is_finite())
+            .map(|b| (b, self.t_s[b], self.dz_um[b], self.columns[b]))
+    }
+}
+
+/// Template-registration tracker (see the module docs). Owns its buffers;
+/// no allocation per scan once built.
+#[derive(Debug, Clone)]
+pub struct RetinaTracker {
+    p: TrackerParams,
+    n_bscans: usize,
+    a_scans: usize,
+    um_per_row: f64,
+    /// Template rows per B-scan and column (NaN: never seen).
+    template: Vec<f64>,
+    /// Samples accumulated per template cell while it is being built.
+    counts: Vec<u32>,
+    /// Valid scans folded into the template so far.
+    scans_in: u32,
+    diffs: Vec<f64>,
+}
+
+impl RetinaTracker {
+    /// A tracker for a geometry (at most [`MAX_BSCANS`] B-scans are used).
+    pub fn new(g: &ScanGeometry, p: TrackerParams) -> Self {
+        let n_bscans = g.n_bscans.min(MAX_BSCANS);
+        Self {
+            p,
+            n_bscans,
+            a_scans: g.a_scans,
+            um_per_row: g.um_per_row,
+            template: vec![f64::NAN; n_bscans * g.a_scans],
+            counts: vec![0; n_bscans * g.a_scans],
+            scans_in: 0,
+            diffs: Vec::with_capacity(g.a_scans),
+        }
+    }
+
+    /// Forgets the template (a new scene).
+    pub fn reset(&mut self) {
+        self.template.fill(f64::NAN);
+        self.counts.fill(0);
+        self.scans_in = 0;
+    }
+
+    /// Registers the ILM rows of one B5-scan (`ilm[b * a_scans + c]`, `-1`
+    /// where absent) acquired at `t_bscan_s[b]`.
+    pub fn observe(&mut self, ilm: &[i16], t_bscan_s: &[f64]) -> RetinaObservation {
+        let mut out = RetinaObservation::EMPTY;
+        let n = self.a_scans;
+        let nb = self.n_bscans.min(t_bscan_s.len());
+        if ilm.len() < nb * n {
+            return out;
+        }
+        out.n = nb;
+        let building = self.scans_in < self.p.template_scans;
+        let mut any = false;
+        for b in 0..nb {
+            out.t_s[b] = t_bscan_s[b];
+            let line = &ilm[b * n..(b + 1) * n];
+            let tpl = &self.template[b * n..(b + 1) * n];
+            self.diffs.clear();
+            self.diffs.extend(
+                line.iter()
+                    .zip(tpl)
+                    .filter(|(&r, t)| r >= 0 && t.is_finite())
+                    .map(|(&r, &t)| r as f64 - t),
+            );
+            let d_rows = if self.scans_in == 0 {
+                // The first valid scan defines the zero displacement.
+                (line.iter().filter(|&&r| r >= 0).count() >= self.p.min_columns).then_some(0.0)
+            } else {
+                self.trimmed_mean()
+            };
+            let Some(d) = d_rows else { continue };
+            any = true;
+            out.dz_um[b] = d * self.um_per_row;
+            out.columns[b] = line
+                .iter()
+                .filter(|&&r| r >= 0)
+                .count()
+                .min(u16::MAX as usize) as u16;
+            // Template upkeep: average while building, then only fill
+            // columns never seen before (frozen, hence anchored).
+            let tpl = &mut self.template[b * n..(b + 1) * n];
+            let cnt = &mut self.counts[b * n..(b + 1) * n];
+            for c in 0..n {
+                let r = line[c];
+                if r < 0 {
+                    continue;
+                }
+                let v = r as f64 - d;
+                if !tpl[c].is_finite() {
+                    tpl[c] = v;
+                    cnt[c] = 1;
+                } else if building && (v - tpl[c]).abs() <= self.p.trim_rows {
+                    cnt[c] += 1;
+                    tpl[c] += (v - tpl[c]) / cnt[c] as f64;
+                }
+            }
+        }
+        if any && building {
+            self.scans_in += 1;
+        }
+        out
+    }
+
+    /// Mean of the differences within `trim_rows` of their median.
+    fn trimmed_mean(&mut self) -> Option<f64> {
+        if self.diffs.len() < self.p.min_columns {
+            return None;
+        }
+        let med = median_in_place(&mut self.diffs)?;
+        let (mut s, mut k) = (0.0, 0usize);
+        for &d in &self.diffs {
+            if (d - med).abs() <= self.p.trim_rows {
+                s += d;
+                k += 1;
+            }
+        }
+        (k >= self.p.min_columns).then(|| s / k as f64)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A tilted, curved ILM shifted by `dz` rows (fractional), quantised by
+    /// ceil as the twin's labels; columns `< hidden` are in the shadow.
+    fn surface(g: &ScanGeometry, dz: f64, hidden: usize, out: &mut [i16]) {
+        for b in 0..g.n_bscans {
+            for c in 0..g.a_scans {
+                let x = c as f64 - 500.0;
+                let f = 300.0 + 0.13 * x + x * x / 9000.0 + b as f64 * 0.4 + dz;
+                out[b * g.a_scans + c] = if c < hidden { -1 } else { f.ceil() as i16 };
+            }
+        }
+    }
+
+    #[test]
+    fn sub_row_displacements_and_moving_shadow() {
+        let g = ScanGeometry::default();
+        let mut tr = RetinaTracker::new(&g, TrackerParams::default());
+        let mut ilm = vec![-1i16; g.n_bscans * g.a_scans];
+        let t = [0.0; 5];
+        for k in 0..10 {
+            surface(&g, 0.0, 300, &mut ilm);
+            let o = tr.observe(&ilm, &t);
+            assert!(o.samples().count() == 5, "scan {k}");
+        }
+        // Shifts of a fraction of a row, with the shadow edge moving: the
+        // paper's median would stay put or jump by whole rows.
+        for (i, dz) in [0.1, 0.37, 1.25, -2.6, 7.9].iter().enumerate() {
+            surface(&g, *dz, 300 - 40 * i, &mut ilm);
+            let o = tr.observe(&ilm, &t);
+            for (_, _, d_um, _) in o.samples() {
+                let err_rows = d_um / g.um_per_row - dz;
+                assert!(err_rows.abs() < 0.05, "dz {dz}: error {err_rows} rows");
+            }
+        }
+    }
+
+    #[test]
+    fn a_minority_of_wrong_columns_is_trimmed() {
+        let g = ScanGeometry::default();
+        let mut tr = RetinaTracker::new(&g, TrackerParams::default());
+        let mut ilm = vec![-1i16; g.n_bscans * g.a_scans];
+        let t = [0.0; 5];
+        for _ in 0..10 {
+            surface(&g, 0.0, 0, &mut ilm);
+            tr.observe(&ilm, &t);
+        }
+        surface(&g, 2.0, 0, &mut ilm);
+        for v in ilm.iter_mut().step_by(3) {
+            *v += 40; // a third of the columns segmented 40 rows too deep
+        }
+        let o = tr.observe(&ilm, &t);
+        for (_, _, d_um, _) in o.samples() {
+            assert!((d_um / g.um_per_row - 2.0).abs() < 0.1, "{d_um}");
+        }
+    }
+
+    #[test]
+    fn too_few_columns_give_no_sample() {
+        let g = ScanGeometry::default();
+        let mut tr = RetinaTracker::new(&g, TrackerParams::default());
+        let mut ilm = vec![-1i16; g.n_bscans * g.a_scans];
+        surface(&g, 0.0, g.a_scans - 10, &mut ilm);
+        let o = tr.observe(&ilm, &[0.0; 5]);
+        assert_eq!(o.samples().count(), 0);
+    }
+}
