@@ -1,14 +1,18 @@
 //! Figures of a run.
 
 use anyhow::Result;
-use mocomp_experiment::{ExperimentConfig, RunResult, TaskConfig};
+use mocomp_experiment::{ExperimentConfig, Phase, RunResult, TaskConfig};
 use mocomp_plot::{render_png, Panel, Series, BLUE, GREEN, ORANGE, RED};
 
 /// The paper's Fig. 4 view: needle tip and stage Z over time, both zeroed at
 /// their starting positions, plus the tip-to-ILM distance error. Injection
 /// runs show their first trial.
 pub fn fig4(cfg: &ExperimentConfig, res: &RunResult) -> Result<Vec<u8>> {
-    let s: Vec<_> = res.samples.iter().filter(|s| s.trial == 0).collect();
+    let s: Vec<_> = res
+        .samples
+        .iter()
+        .filter(|s| s.trial == 0 && s.phase != Phase::Warmup)
+        .collect();
     let t: Vec<f64> = s.iter().map(|x| x.t_s).collect();
     let (n0, s0) = s
         .first()

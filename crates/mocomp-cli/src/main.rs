@@ -1,6 +1,7 @@
 //! `mocomp`: the command-line front end (a thin adapter: parsing arguments,
 //! reading and writing files, progress bars).
 
+mod compare;
 mod credibility;
 mod figures;
 mod segment;
@@ -32,8 +33,9 @@ enum SegArg {
 }
 
 #[derive(Clone, Copy, ValueEnum, PartialEq, Eq, Debug)]
-enum CtrlArg {
+pub(crate) enum CtrlArg {
     Paper,
+    Predictive,
 }
 
 #[derive(Subcommand)]
@@ -84,6 +86,44 @@ enum Cmd {
         /// Output folder.
         #[arg(long)]
         out: PathBuf,
+    },
+    /// Run several controllers on the same experiment, seeds and segmenter,
+    /// and compare their metrics.
+    Compare {
+        /// A preset name or a TOML config file.
+        experiment: String,
+        /// Number of seeds (from the config's seed, or --seed, upwards).
+        #[arg(long, default_value_t = 5)]
+        seeds: u64,
+        /// First seed.
+        #[arg(long)]
+        seed: Option<u64>,
+        /// Controllers, comma-separated.
+        #[arg(
+            long,
+            value_enum,
+            value_delimiter = ',',
+            default_value = "paper,predictive"
+        )]
+        controllers: Vec<CtrlArg>,
+        /// Segmenter (overrides the config).
+        #[arg(long, value_enum)]
+        segmenter: Option<SegArg>,
+        /// Wrong-scan rate of the oracle segmenter.
+        #[arg(long)]
+        error_rate: Option<f64>,
+        /// Simulated duration of a hold-distance run (s).
+        #[arg(long)]
+        duration: Option<f64>,
+        /// Number of injections (injection experiments).
+        #[arg(long)]
+        trials: Option<usize>,
+        /// Output folder.
+        #[arg(long, default_value = "out/compare")]
+        out: PathBuf,
+        /// Hide the progress bar.
+        #[arg(long)]
+        quiet: bool,
     },
     /// Reproduce the paper's outcomes with the paper's controller over many
     /// seeds and write the credibility table (docs/credibility.md).
@@ -156,33 +196,50 @@ fn dispatch(cli: Cli) -> Result<()> {
             if let Some(d) = duration {
                 cfg.duration_s = d;
             }
-            if let Some(CtrlArg::Paper) = controller {
-                if !matches!(cfg.controller, ControllerConfig::Paper { .. }) {
-                    cfg.controller = ControllerConfig::default();
-                }
+            if let Some(c) = controller {
+                set_controller(&mut cfg, c);
             }
-            match (segmenter, error_rate) {
-                (Some(SegArg::Classical), None) => cfg.segmenter = SegmenterConfig::Classical,
-                (Some(SegArg::Classical), Some(_)) => {
-                    return Err(user("--error-rate applies to the oracle segmenter only"))
-                }
-                (Some(SegArg::Oracle), r) => {
-                    cfg.segmenter = SegmenterConfig::Oracle {
-                        error_rate: r.unwrap_or(0.0),
-                    }
-                }
-                (None, Some(r)) => match &mut cfg.segmenter {
-                    SegmenterConfig::Oracle { error_rate } => *error_rate = r,
-                    _ => return Err(user("--error-rate applies to the oracle segmenter only")),
-                },
-                (None, None) => {}
-            }
+            apply_segmenter(&mut cfg, segmenter, error_rate)?;
             cfg.validate().map_err(user)?;
             if print_config {
                 print!("{}", cfg.to_toml());
                 return Ok(());
             }
             run_and_write(&cfg, &out, quiet)
+        }
+        Cmd::Compare {
+            experiment,
+            seeds,
+            seed,
+            controllers,
+            segmenter,
+            error_rate,
+            duration,
+            trials,
+            out,
+            quiet,
+        } => {
+            if seeds == 0 || controllers.is_empty() {
+                return Err(user(
+                    "--seeds must be at least 1 and --controllers must name one",
+                ));
+            }
+            let mut cfg = load_experiment(&experiment)?;
+            if let Some(s) = seed {
+                cfg.seed = s;
+            }
+            if let Some(d) = duration {
+                cfg.duration_s = d;
+            }
+            if let Some(n) = trials {
+                match &mut cfg.task {
+                    mocomp_experiment::TaskConfig::Injection { trials, .. } => *trials = n,
+                    _ => return Err(user("--trials applies to injection experiments only")),
+                }
+            }
+            apply_segmenter(&mut cfg, segmenter, error_rate)?;
+            cfg.validate().map_err(user)?;
+            compare::run(&cfg, seeds, &controllers, &out, quiet)
         }
         Cmd::Segment {
             inputs,
@@ -209,6 +266,45 @@ fn dispatch(cli: Cli) -> Result<()> {
             };
             credibility::run(seeds, seg, &out)
         }
+    }
+}
+
+/// Applies `--segmenter` and `--error-rate`.
+fn apply_segmenter(
+    cfg: &mut ExperimentConfig,
+    segmenter: Option<SegArg>,
+    error_rate: Option<f64>,
+) -> Result<()> {
+    match (segmenter, error_rate) {
+        (Some(SegArg::Classical), None) => cfg.segmenter = SegmenterConfig::Classical,
+        (Some(SegArg::Classical), Some(_)) => {
+            return Err(user("--error-rate applies to the oracle segmenter only"))
+        }
+        (Some(SegArg::Oracle), r) => {
+            cfg.segmenter = SegmenterConfig::Oracle {
+                error_rate: r.unwrap_or(0.0),
+            }
+        }
+        (None, Some(r)) => match &mut cfg.segmenter {
+            SegmenterConfig::Oracle { error_rate } => *error_rate = r,
+            _ => return Err(user("--error-rate applies to the oracle segmenter only")),
+        },
+        (None, None) => {}
+    }
+    Ok(())
+}
+
+/// Selects a controller, keeping the config's own settings when it already
+/// uses that kind.
+pub(crate) fn set_controller(cfg: &mut ExperimentConfig, c: CtrlArg) {
+    match c {
+        CtrlArg::Paper if !matches!(cfg.controller, ControllerConfig::Paper { .. }) => {
+            cfg.controller = ControllerConfig::default();
+        }
+        CtrlArg::Predictive if !matches!(cfg.controller, ControllerConfig::Predictive(_)) => {
+            cfg.controller = ControllerConfig::Predictive(Default::default());
+        }
+        _ => {}
     }
 }
 
@@ -268,6 +364,9 @@ fn run_and_write(cfg: &ExperimentConfig, out: &Path, quiet: bool) -> Result<()> 
     write("config.toml", cfg.to_toml().as_bytes())?;
     if !res.trials.is_empty() {
         write("trials.csv", output::trials_csv(&res).as_bytes())?;
+    }
+    if res.supervisor_counts.is_some() {
+        write("supervisor.csv", output::interventions_csv(&res).as_bytes())?;
     }
     write("plot.png", &figures::fig4(cfg, &res)?)?;
     let m = &res.metrics;

@@ -26,11 +26,13 @@
 use crate::kalman::{Kalman, ProcessModel, Update};
 use crate::{check, ControlError};
 use mocomp_perception::{RetinaObservation, MAX_BSCANS};
+use serde::{Deserialize, Serialize};
 
 const N: usize = 3 + MAX_BSCANS - 1;
 
 /// Parameters of the estimator.
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
 pub struct EstimatorParams {
     /// White-jerk power spectral density, um^2/s^5.
     pub jerk_psd: f64,

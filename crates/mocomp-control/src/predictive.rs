@@ -27,9 +27,11 @@ use crate::estimator::{EstimatorParams, RetinaEstimator};
 use crate::{check, ControlError, Controller};
 use mocomp_core::{TipPosition, TipVelocity, UM_PER_MM};
 use mocomp_perception::ScanMeasurement;
+use serde::{Deserialize, Serialize};
 
 /// Parameters of the predictive controller.
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
 pub struct PredictiveParams {
     pub estimator: EstimatorParams,
     /// Proportional gain on the predicted position error, 1/s.
@@ -51,6 +53,11 @@ pub struct PredictiveParams {
     pub dead_reckon_max_s: f64,
     /// Rate of the outer loop on the OCT-measured distance, 1/s (0: off).
     pub image_correction_per_s: f64,
+    /// Command period at the robot (between scans too), s.
+    pub command_period_s: f64,
+    /// Add the predicted retinal velocity to the insertion controller's
+    /// command while inserting.
+    pub insertion_feedforward: bool,
 }
 
 impl Default for PredictiveParams {
@@ -63,9 +70,11 @@ impl Default for PredictiveParams {
             horizon_s: 0.05,
             speed_max_mm_per_s: 1.0,
             accel_max_mm_per_s2: 4.0,
-            coast_max_s: 0.4,
+            coast_max_s: 0.6,
             dead_reckon_max_s: 0.2,
             image_correction_per_s: 0.0,
+            command_period_s: 0.01,
+            insertion_feedforward: true,
         }
     }
 }

@@ -2,8 +2,8 @@
 //! overrides commands that the data cannot justify.
 //!
 //! Rules, in priority order:
-//! 1. **Stale data**: no valid scan for more than `stale_s` -> ramp to zero
-//!    velocity at the acceleration limit; none for more than `retract_after_s`
+//! 1. **Stale data**: no valid scan for more than `stale_s` -> ramp the
+//!    command linearly to zero over `stale_ramp_s`; none for more than `retract_after_s`
 //!    -> retract `retract_um` upward at `retract_mm_per_s`, then hold.
 //! 2. **Low quality** (too few ILM points, coverage too low, or every retinal
 //!    sample rejected as an implausible jump): the controller may coast on
@@ -23,6 +23,7 @@
 use crate::{check, ControlError};
 use mocomp_core::{TipPosition, TipVelocity, UM_PER_MM};
 use mocomp_perception::ScanMeasurement;
+use serde::{Deserialize, Serialize};
 
 /// Why the supervisor intervened.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord)]
@@ -72,9 +73,11 @@ impl Reason {
 }
 
 /// Supervisor parameters.
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
 pub struct SupervisorParams {
     pub stale_s: f64,
+    pub stale_ramp_s: f64,
     pub retract_after_s: f64,
     pub retract_um: f64,
     pub retract_mm_per_s: f64,
@@ -83,6 +86,7 @@ pub struct SupervisorParams {
     pub coast_scans: u32,
     pub no_go_depth: f64,
     pub retina_speed_bound_um_per_s: f64,
+    pub jump_margin_um: f64,
     pub horizon_s: f64,
     pub speed_max_mm_per_s: f64,
     pub accel_max_mm_per_s2: f64,
@@ -92,6 +96,7 @@ impl Default for SupervisorParams {
     fn default() -> Self {
         Self {
             stale_s: 0.3,
+            stale_ramp_s: 0.3,
             retract_after_s: 1.0,
             retract_um: 300.0,
             retract_mm_per_s: 0.3,
@@ -100,6 +105,7 @@ impl Default for SupervisorParams {
             coast_scans: 3,
             no_go_depth: 0.85,
             retina_speed_bound_um_per_s: 150.0,
+            jump_margin_um: 15.0,
             horizon_s: 0.1,
             speed_max_mm_per_s: 1.0,
             accel_max_mm_per_s2: 5.0,
@@ -148,6 +154,7 @@ impl SupervisorParams {
             0.0,
             1e5,
         )?;
+        check("supervisor.jump_margin_um", self.jump_margin_um, 0.0, 1e4)?;
         check("supervisor.horizon_s", self.horizon_s, 1e-3, 10.0)?;
         check(
             "supervisor.speed_max_mm_per_s",
@@ -188,6 +195,8 @@ pub struct Supervisor {
     active: u8,
     counts: [u64; 7],
     robot_z_um: Option<f64>,
+    /// (time, median ILM) of the last good scan.
+    last_good: Option<(f64, f64)>,
 }
 
 impl Supervisor {
@@ -205,6 +214,7 @@ impl Supervisor {
             active: 0,
             counts: [0; 7],
             robot_z_um: None,
+            last_good: None,
         })
     }
 
@@ -218,26 +228,34 @@ impl Supervisor {
         self.counts.iter().sum()
     }
 
-    /// Takes a processed scan: judges its quality and records where the tip
-    /// is. `retina_rejected` is true when the estimator rejected every
-    /// retinal sample of the scan (an implausible jump).
-    pub fn on_scan(
-        &mut self,
-        now_s: f64,
-        m: &ScanMeasurement,
-        retina_rejected: bool,
-        robot: Option<TipPosition>,
-    ) {
-        let good = m.ilm_median_um.is_some()
-            && m.ilm_points >= self.p.min_ilm_points
-            && m.ilm_coverage >= self.p.min_ilm_coverage
-            && !retina_rejected;
+    /// Takes a processed scan: judges its quality (enough ILM, and no
+    /// implausible jump of the median ILM: more than the retina could move
+    /// at `retina_speed_bound_um_per_s` since the last good scan, plus
+    /// `jump_margin_um`) and records where the tip is.
+    pub fn on_scan(&mut self, now_s: f64, m: &ScanMeasurement, robot: Option<TipPosition>) {
+        let enough =
+            m.ilm_points >= self.p.min_ilm_points && m.ilm_coverage >= self.p.min_ilm_coverage;
+        let plausible = match (m.ilm_median_um, self.last_good) {
+            (Some(z), Some((t0, z0))) => {
+                (z - z0).abs()
+                    <= self.p.retina_speed_bound_um_per_s * (m.t_mid_s - t0).abs()
+                        + self.p.jump_margin_um
+            }
+            (Some(_), None) => true,
+            (None, _) => false,
+        };
+        let good = enough && plausible;
         if good {
             self.last_valid_t_s = now_s;
             self.bad_scans = 0;
             self.retract_from_z_um = None;
+            self.last_good = m.ilm_median_um.map(|z| (m.t_mid_s, z));
         } else {
             self.bad_scans = self.bad_scans.saturating_add(1);
+            // A persistent new level is real: re-baseline on it.
+            if enough && self.bad_scans > self.p.coast_scans + 1 {
+                self.last_good = m.ilm_median_um.map(|z| (m.t_mid_s, z));
+            }
         }
         if let Some(r) = robot {
             self.robot_z_um = Some(r.z_um);
@@ -297,7 +315,14 @@ impl Supervisor {
             };
         } else if age > self.p.stale_s {
             fired |= Reason::Stale.bit();
-            v = TipVelocity::ZERO;
+            // Ramp the command down to zero over `stale_ramp_s`.
+            let f = if self.p.stale_ramp_s > 0.0 {
+                (1.0 - (age - self.p.stale_s) / self.p.stale_ramp_s).clamp(0.0, 1.0)
+            } else {
+                0.0
+            };
+            v.vz_mm_per_s *= f;
+            v.vx_mm_per_s *= f;
         } else if self.bad_scans > self.p.coast_scans {
             fired |= Reason::LowQuality.bit();
             v = TipVelocity::ZERO;
@@ -408,12 +433,17 @@ mod tests {
     #[test]
     fn stale_data_ramps_to_zero_then_retracts() {
         let mut s = Supervisor::new(SupervisorParams::default(), 0.0).unwrap();
-        s.on_scan(0.0, &scan(0.0, 3000, None), false, robot(0.0, 0.0));
+        s.on_scan(0.0, &scan(0.0, 3000, None), robot(0.0, 0.0));
         let (v, f) = s.filter(0.2, DOWN, robot(0.2, 0.0));
         assert_eq!((v, f), (DOWN, 0));
-        let (v, f) = s.filter(0.35, DOWN, robot(0.35, 0.0));
-        assert_eq!(v, TipVelocity::ZERO);
+        let (v, f) = s.filter(0.45, DOWN, robot(0.45, 0.0));
+        assert!(
+            (v.vz_mm_per_s - 0.05).abs() < 1e-9,
+            "half-way down the ramp: {v:?}"
+        );
         assert!(Supervisor::reasons(f).any(|r| r == Reason::Stale));
+        let (v, _) = s.filter(0.7, DOWN, robot(0.7, 0.0));
+        assert_eq!(v, TipVelocity::ZERO);
         let (v, f) = s.filter(1.1, DOWN, robot(1.1, 0.0));
         assert!(v.vz_mm_per_s < 0.0, "retracts upward: {v:?}");
         assert!(Supervisor::reasons(f).any(|r| r == Reason::Retract));
@@ -428,10 +458,10 @@ mod tests {
     fn low_quality_coasts_then_holds() {
         let mut s = Supervisor::new(SupervisorParams::default(), 0.0).unwrap();
         let mut t = 0.0;
-        s.on_scan(t, &scan(t, 3000, None), false, robot(t, 0.0));
+        s.on_scan(t, &scan(t, 3000, None), robot(t, 0.0));
         for k in 0..5 {
             t += 0.05;
-            s.on_scan(t, &scan(t, 10, None), false, robot(t, 0.0));
+            s.on_scan(t, &scan(t, 10, None), robot(t, 0.0));
             let (v, _) = s.filter(t, DOWN, robot(t, 0.0));
             if k < 3 {
                 assert_eq!(v, DOWN, "coasts on scan {k}");
@@ -439,15 +469,18 @@ mod tests {
                 assert_eq!(v, TipVelocity::ZERO, "holds on scan {k}");
             }
         }
-        // An implausible jump counts as low quality too.
+        // An implausible jump of the median ILM counts as low quality too.
         let mut s = Supervisor::new(SupervisorParams::default(), 0.0).unwrap();
-        for k in 0..5 {
+        s.on_scan(0.0, &scan(0.0, 3000, None), robot(0.0, 0.0));
+        for k in 1..=4 {
             let t = 0.05 * k as f64;
-            s.on_scan(t, &scan(t, 3000, None), true, robot(t, 0.0));
+            let mut m = scan(t, 3000, None);
+            m.ilm_median_um = Some(1200.0); // 200 um in 50 ms: impossible
+            s.on_scan(t, &m, robot(t, 0.0));
         }
-        assert_eq!(s.filter(0.25, DOWN, robot(0.25, 0.0)).0, TipVelocity::ZERO);
-        t += 0.05;
-        s.on_scan(t, &scan(t, 3000, None), false, robot(t, 0.0));
+        assert_eq!(s.filter(0.2, DOWN, robot(0.2, 0.0)).0, TipVelocity::ZERO);
+        t = 0.25;
+        s.on_scan(t, &scan(t, 3000, None), robot(t, 0.0));
         assert_eq!(s.filter(t, DOWN, robot(t, 0.0)).0, DOWN);
     }
 
@@ -460,7 +493,7 @@ mod tests {
         let mut s = Supervisor::new(p, 0.0).unwrap();
         // Tip 200 um below the ILM of a 400 um retina (relative depth 0.5).
         let (mut z, mut t) = (0.0, 0.0);
-        s.on_scan(t, &scan(t, 3000, Some(200.0)), false, robot(t, z));
+        s.on_scan(t, &scan(t, 3000, Some(200.0)), robot(t, z));
         let mut deepest: f64 = 0.0;
         for _ in 0..5000 {
             t += 0.001;
@@ -468,7 +501,7 @@ mod tests {
             z += v.vz_mm_per_s * UM_PER_MM * 0.001;
             // New scans every 0.1 s show the true depth (static retina).
             if ((t * 1000.0).round() as u64).is_multiple_of(100) {
-                s.on_scan(t, &scan(t, 3000, Some(200.0 + z)), false, robot(t, z));
+                s.on_scan(t, &scan(t, 3000, Some(200.0 + z)), robot(t, z));
             }
             deepest = deepest.max(200.0 + z);
         }
@@ -484,7 +517,7 @@ mod tests {
     #[test]
     fn limits_and_non_finite() {
         let mut s = Supervisor::new(SupervisorParams::default(), 0.0).unwrap();
-        s.on_scan(0.0, &scan(0.0, 3000, None), false, robot(0.0, 0.0));
+        s.on_scan(0.0, &scan(0.0, 3000, None), robot(0.0, 0.0));
         let fast = TipVelocity {
             vx_mm_per_s: 0.0,
             vz_mm_per_s: 5.0,

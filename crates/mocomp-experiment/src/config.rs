@@ -2,6 +2,7 @@
 //! (`deny_unknown_fields` everywhere; no string-keyed settings).
 
 use crate::ExperimentError;
+use mocomp_control::{PredictiveParams, SupervisorParams};
 use mocomp_twin::{MotionSpec, TwinSpec};
 use serde::{Deserialize, Serialize};
 
@@ -30,6 +31,12 @@ pub struct ExperimentConfig {
     /// Which segmenter reads the scans.
     #[serde(default)]
     pub segmenter: SegmenterConfig,
+    /// The safety supervisor between controller and robot.
+    #[serde(default)]
+    pub supervisor: SupervisorConfig,
+    /// Injected faults (all off by default).
+    #[serde(default)]
+    pub faults: FaultConfig,
     /// Digital-twin parameters (all defaulted; see docs/twin.md).
     #[serde(default)]
     pub twin: TwinSpec,
@@ -53,6 +60,11 @@ pub enum TaskConfig {
     HoldDistance {
         /// Start height of the tip above the ILM, drawn uniformly (um).
         start_height_um: [f64; 2],
+        /// The OCT and the pipeline run this long, robot still, before
+        /// compensation starts (as when a surgeon engages it); the reference
+        /// distance and all errors count from then.
+        #[serde(default = "default_warmup")]
+        warmup_s: f64,
     },
     /// Paper experiment 2: insert, then compensate while injecting.
     Injection {
@@ -94,9 +106,15 @@ pub enum ControllerConfig {
         #[serde(default = "one")]
         threshold_um: f64,
     },
+    /// The predictive, drift-free controller (docs/control.md).
+    Predictive(PredictiveParams),
 }
 
 fn one() -> f64 {
+    1.0
+}
+
+fn default_warmup() -> f64 {
     1.0
 }
 
@@ -115,7 +133,92 @@ impl ControllerConfig {
     pub fn kind_name(&self) -> &'static str {
         match self {
             ControllerConfig::Paper { .. } => "paper",
+            ControllerConfig::Predictive(_) => "predictive",
         }
+    }
+}
+
+/// The supervisor section.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct SupervisorConfig {
+    /// Supervise the predictive controller.
+    pub enabled: bool,
+    /// Also supervise the paper's controller (off: it runs as published).
+    pub supervise_paper: bool,
+    /// The rules' parameters.
+    pub rules: SupervisorParams,
+}
+
+impl Default for SupervisorConfig {
+    fn default() -> Self {
+        Self {
+            enabled: true,
+            supervise_paper: false,
+            rules: SupervisorParams::default(),
+        }
+    }
+}
+
+/// A period without any scan.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Blackout {
+    pub start_s: f64,
+    pub duration_s: f64,
+}
+
+/// Injected faults, for robustness campaigns. Rates are per event (scan,
+/// command, encoder reading); all default to 0.
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct FaultConfig {
+    /// Fraction of acquired B5-scans lost before processing.
+    pub dropped_scan_rate: f64,
+    /// Fraction of scans whose processing is delayed by a spike.
+    pub latency_spike_rate: f64,
+    /// Size range of a latency spike, s.
+    pub latency_spike_s: [f64; 2],
+    /// Fraction of scans wrongly segmented (ILM/RPE shifted over 30..70% of
+    /// the A-scans by 10..60 rows), whatever the segmenter.
+    pub wrong_scan_rate: f64,
+    /// A period without scans (per trial, from its start).
+    pub blackout: Option<Blackout>,
+    /// Fraction of robot velocity commands lost (the robot keeps the last).
+    pub lost_command_rate: f64,
+    /// Probability per command period that the encoder reading drops out.
+    pub robot_dropout_rate: f64,
+    /// Duration range of an encoder dropout, s.
+    pub robot_dropout_s: [f64; 2],
+}
+
+impl FaultConfig {
+    /// Whether any fault is configured.
+    pub fn any(&self) -> bool {
+        self.dropped_scan_rate > 0.0
+            || self.latency_spike_rate > 0.0
+            || self.wrong_scan_rate > 0.0
+            || self.blackout.is_some()
+            || self.lost_command_rate > 0.0
+            || self.robot_dropout_rate > 0.0
+    }
+    fn validate(&self) -> Result<(), ExperimentError> {
+        for (n, v) in [
+            ("faults.dropped_scan_rate", self.dropped_scan_rate),
+            ("faults.latency_spike_rate", self.latency_spike_rate),
+            ("faults.wrong_scan_rate", self.wrong_scan_rate),
+            ("faults.lost_command_rate", self.lost_command_rate),
+            ("faults.robot_dropout_rate", self.robot_dropout_rate),
+        ] {
+            num(n, v, 0.0, 1.0)?;
+        }
+        pair("faults.latency_spike_s", self.latency_spike_s, 0.0, 60.0)?;
+        pair("faults.robot_dropout_s", self.robot_dropout_s, 0.0, 60.0)?;
+        if let Some(b) = self.blackout {
+            num("faults.blackout.start_s", b.start_s, 0.0, 1e6)?;
+            num("faults.blackout.duration_s", b.duration_s, 0.0, 1e6)?;
+        }
+        Ok(())
     }
 }
 
@@ -197,8 +300,12 @@ impl ExperimentConfig {
             1.0,
         )?;
         match &self.task {
-            TaskConfig::HoldDistance { start_height_um } => {
+            TaskConfig::HoldDistance {
+                start_height_um,
+                warmup_s,
+            } => {
                 pair("task.start_height_um", *start_height_um, 0.0, 2000.0)?;
+                num("task.warmup_s", *warmup_s, 0.0, 600.0)?;
             }
             TaskConfig::Injection {
                 trials,
@@ -243,7 +350,13 @@ impl ExperimentConfig {
                     num("controller.speed_mm_per_s", *v, 0.0, 5.0)?;
                 }
             }
+            ControllerConfig::Predictive(p) => p.validate().map_err(|e| err(e.to_string()))?,
         }
+        self.supervisor
+            .rules
+            .validate()
+            .map_err(|e| err(e.to_string()))?;
+        self.faults.validate()?;
         if let SegmenterConfig::Oracle { error_rate } = self.segmenter {
             num("segmenter.error_rate", error_rate, 0.0, 1.0)?;
         }

@@ -40,6 +40,12 @@ pub struct Metrics {
     pub rpe_violations: Option<usize>,
     #[serde(skip_serializing_if = "Option::is_none")]
     pub insertion_failures: Option<usize>,
+    /// Supervisor interventions (episodes), supervised runs only.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub supervisor_interventions: Option<u64>,
+    /// The same, per reason.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub supervisor_by_reason: Option<std::collections::BTreeMap<String, u64>>,
 }
 
 /// Max |e| and RMS of e.

@@ -93,3 +93,12 @@ pub fn metrics_json(r: &RunResult) -> String {
     s.push('\n');
     s
 }
+
+/// `supervisor.csv`: one row per intervention (when a rule became active).
+pub fn interventions_csv(r: &RunResult) -> String {
+    let mut s = String::from("trial,t_s,reason\n");
+    for i in &r.interventions {
+        let _ = writeln!(s, "{},{:.3},{}", i.trial, i.t_s, i.reason);
+    }
+    s
+}

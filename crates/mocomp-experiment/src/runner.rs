@@ -3,22 +3,26 @@
 //! latency comes from the twin's timing model (never from the wall clock, so
 //! runs are bit-reproducible).
 
-use crate::config::{ControllerConfig, ExperimentConfig, SegmenterConfig, TaskConfig};
+use crate::config::{ControllerConfig, ExperimentConfig, FaultConfig, SegmenterConfig, TaskConfig};
 use crate::metrics::{lag_and_gain, max_and_rms, period_stats, Metrics};
 use crate::ExperimentError;
 use mocomp_control::{
     Controller, InsertionController, InsertionParams, InsertionState, PaperController, PaperParams,
+    PredictiveController, Supervisor,
 };
-use mocomp_core::{B5Scan, LabelMap, Rng, ScanSource, TipRobot, TipVelocity};
+use mocomp_core::{B5Scan, LabelMap, Rng, ScanSource, TipPosition, TipRobot, TipVelocity};
 use mocomp_perception::{
-    ClassicalSegmenter, OracleSegmenter, ScanMeasurement, Segmenter, SurfaceAnalyzer, Surfaces,
+    corrupt_scan, ClassicalSegmenter, OracleSegmenter, ScanMeasurement, Segmenter, SurfaceAnalyzer,
+    Surfaces,
 };
 use mocomp_twin::{Motion, Twin};
-use std::collections::VecDeque;
+use std::collections::{BTreeMap, VecDeque};
 
 /// What the robot is doing.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Phase {
+    /// The OCT and pipeline run, the robot is still (before a hold).
+    Warmup,
     /// Holding the distance (experiment 1).
     Hold,
     /// Inserting towards the target depth.
@@ -33,6 +37,7 @@ impl Phase {
     /// Name used in CSV files.
     pub fn as_str(&self) -> &'static str {
         match self {
+            Phase::Warmup => "warmup",
             Phase::Hold => "hold",
             Phase::Insert => "insert",
             Phase::Inject => "inject",
@@ -90,13 +95,36 @@ pub struct TrialOutcome {
     pub max_relative_depth: f64,
 }
 
+/// A supervisor intervention (logged when a rule becomes active).
+#[derive(Debug, Clone, PartialEq)]
+pub struct Intervention {
+    pub trial: usize,
+    pub t_s: f64,
+    pub reason: &'static str,
+}
+
 /// Everything a run produced.
 #[derive(Debug, Clone)]
 pub struct RunResult {
     pub samples: Vec<Sample>,
     pub scans: Vec<ScanEvent>,
     pub trials: Vec<TrialOutcome>,
+    /// Supervisor interventions, in time order per trial.
+    pub interventions: Vec<Intervention>,
+    /// Interventions per reason (supervised runs only).
+    pub supervisor_counts: Option<BTreeMap<String, u64>>,
     pub metrics: Metrics,
+}
+
+/// The insertion command plus, if enabled, the predicted retinal velocity.
+fn with_feedforward(v: TipVelocity, enabled: bool, c: &dyn Controller, t: f64) -> TipVelocity {
+    match c.retina_velocity_um_per_s(t).filter(|_| enabled) {
+        Some(ff) if ff.is_finite() => TipVelocity {
+            vx_mm_per_s: v.vx_mm_per_s,
+            vz_mm_per_s: v.vz_mm_per_s + ff / 1000.0,
+        },
+        _ => v,
+    }
 }
 
 fn make_segmenter(cfg: &SegmenterConfig, seed: u64) -> Box<dyn Segmenter> {
@@ -128,6 +156,9 @@ fn make_controller(
             .map_err(|e| ExperimentError::Config(e.to_string()))?;
             Ok(Box::new(c))
         }
+        ControllerConfig::Predictive(p) => Ok(Box::new(
+            PredictiveController::new(*p).map_err(|e| ExperimentError::Config(e.to_string()))?,
+        )),
     }
 }
 
@@ -162,6 +193,8 @@ pub fn run(
         samples: Vec::new(),
         scans: Vec::new(),
         trials: Vec::new(),
+        interventions: Vec::new(),
+        supervisor_counts: None,
         metrics: empty_metrics(cfg),
     };
     let mut errors: Vec<f64> = Vec::new();
@@ -188,7 +221,9 @@ pub fn run(
             simulated_s += b.t_s - a.t_s;
         }
         let window: Vec<&Sample> = match cfg.task {
-            TaskConfig::HoldDistance { .. } => samples.iter().collect(),
+            TaskConfig::HoldDistance { .. } => {
+                samples.iter().filter(|s| s.phase == Phase::Hold).collect()
+            }
             TaskConfig::Injection { .. } => samples
                 .iter()
                 .filter(|s| s.phase == Phase::Inject)
@@ -257,6 +292,10 @@ pub fn run(
         m.rpe_violations = Some(t.iter().filter(|r| r.rpe_violation).count());
         m.insertion_failures = Some(t.iter().filter(|r| !r.inserted).count());
     }
+    if let Some(c) = &out.supervisor_counts {
+        m.supervisor_interventions = Some(c.values().sum());
+        m.supervisor_by_reason = Some(c.clone());
+    }
     progress(1.0);
     Ok(out)
 }
@@ -288,7 +327,122 @@ fn empty_metrics(cfg: &ExperimentConfig) -> Metrics {
         vitreous_injections: None,
         rpe_violations: None,
         insertion_failures: None,
+        supervisor_interventions: None,
+        supervisor_by_reason: None,
     }
+}
+
+/// Injected faults of one trial, on their own RNG stream.
+struct Faults {
+    cfg: FaultConfig,
+    rng: Rng,
+    scratch: Vec<u8>,
+    dropout_until_s: f64,
+    next_dropout_draw_s: f64,
+}
+
+impl Faults {
+    fn new(cfg: &FaultConfig, seed: u64) -> Self {
+        Self {
+            cfg: cfg.clone(),
+            rng: Rng::derive(seed, "faults"),
+            scratch: Vec::new(),
+            dropout_until_s: f64::NEG_INFINITY,
+            next_dropout_draw_s: 0.0,
+        }
+    }
+    fn chance(&mut self, p: f64) -> bool {
+        p > 0.0 && self.rng.chance(p)
+    }
+    /// Whether a scan acquired at `t_s` is lost.
+    fn drop_scan(&mut self, t_s: f64) -> bool {
+        if let Some(b) = self.cfg.blackout {
+            if t_s >= b.start_s && t_s < b.start_s + b.duration_s {
+                return true;
+            }
+        }
+        let p = self.cfg.dropped_scan_rate;
+        self.chance(p)
+    }
+    fn latency_spike_s(&mut self) -> f64 {
+        let p = self.cfg.latency_spike_rate;
+        if self.chance(p) {
+            let [lo, hi] = self.cfg.latency_spike_s;
+            self.rng.range(lo, hi)
+        } else {
+            0.0
+        }
+    }
+    fn wrong_scan(&mut self, labels: &mut [LabelMap]) -> bool {
+        let p = self.cfg.wrong_scan_rate;
+        if self.chance(p) {
+            corrupt_scan(labels, &mut self.rng, &mut self.scratch);
+            true
+        } else {
+            false
+        }
+    }
+    fn lose_command(&mut self) -> bool {
+        let p = self.cfg.lost_command_rate;
+        self.chance(p)
+    }
+    /// The encoder reading, or `None` during a dropout (drawn every 10 ms).
+    fn robot(&mut self, t_s: f64, reading: Option<TipPosition>) -> Option<TipPosition> {
+        if self.cfg.robot_dropout_rate > 0.0 && t_s >= self.next_dropout_draw_s {
+            self.next_dropout_draw_s = t_s + 0.01;
+            if t_s >= self.dropout_until_s {
+                let p = self.cfg.robot_dropout_rate;
+                if self.chance(p) {
+                    let [lo, hi] = self.cfg.robot_dropout_s;
+                    self.dropout_until_s = t_s + self.rng.range(lo, hi);
+                }
+            }
+        }
+        if t_s < self.dropout_until_s {
+            None
+        } else {
+            reading
+        }
+    }
+}
+
+/// Sends a requested command through the supervisor (if any) and the
+/// lost-command fault; returns what was sent.
+#[allow(clippy::too_many_arguments)]
+fn send(
+    t: f64,
+    trial: usize,
+    requested: TipVelocity,
+    robot: Option<TipPosition>,
+    supervisor: &mut Option<Supervisor>,
+    prev_fired: &mut u8,
+    interventions: &mut Vec<Intervention>,
+    faults: &mut Faults,
+    twin: &mut Twin,
+    controller: &mut dyn Controller,
+) -> Result<TipVelocity, ExperimentError> {
+    let v = match supervisor.as_mut() {
+        Some(s) => {
+            let (v, fired) = s.filter(t, requested, robot);
+            for r in Supervisor::reasons(fired & !*prev_fired) {
+                interventions.push(Intervention {
+                    trial,
+                    t_s: t,
+                    reason: r.name(),
+                });
+            }
+            *prev_fired = fired;
+            v
+        }
+        None if requested.is_finite() => requested,
+        None => TipVelocity::ZERO,
+    };
+    if !faults.lose_command() {
+        twin.command(t, v)
+            .map_err(|e| ExperimentError::Runtime(e.to_string()))?;
+    }
+    controller.sent(v);
+    Ok(v)
 }
 
 /// One trial: a fresh eye, needle and robot.
@@ -309,12 +463,18 @@ fn run_trial(
     let g = *twin.geometry();
     let mut rng = Rng::derive(seed, "task");
     let (lo, hi) = match &cfg.task {
-        TaskConfig::HoldDistance { start_height_um }
+        TaskConfig::HoldDistance {
+            start_height_um, ..
+        }
         | TaskConfig::Injection {
             start_height_um, ..
         } => (start_height_um[0], start_height_um[1]),
     };
     twin.place_tip_above_ilm(rng.range(lo, hi));
+    let warmup_s = match &cfg.task {
+        TaskConfig::HoldDistance { warmup_s, .. } => *warmup_s,
+        TaskConfig::Injection { .. } => 0.0,
+    };
     let mut insertion = match &cfg.task {
         TaskConfig::HoldDistance { .. } => None,
         TaskConfig::Injection {
@@ -349,8 +509,28 @@ fn run_trial(
         } => *insertion_timeout_s,
         _ => f64::INFINITY,
     };
+    let is_paper = matches!(cfg.controller, ControllerConfig::Paper { .. });
+    let supervised = cfg.supervisor.enabled && (!is_paper || cfg.supervisor.supervise_paper);
+    let mut supervisor = if supervised {
+        Some(
+            Supervisor::new(cfg.supervisor.rules, 0.0)
+                .map_err(|e| ExperimentError::Config(e.to_string()))?,
+        )
+    } else {
+        None
+    };
+    // Commands between scans: the predictive controller's rate; a
+    // supervised paper controller is re-checked at 100 Hz.
+    let (tick_period_s, insertion_ff) = match &cfg.controller {
+        ControllerConfig::Predictive(p) => (Some(p.command_period_s), p.insertion_feedforward),
+        ControllerConfig::Paper { .. } => (supervised.then_some(0.01), false),
+    };
+    let mut faults = Faults::new(&cfg.faults, seed);
+    let mut prev_fired = 0u8;
     let mut phase = if insertion.is_some() {
         Phase::Insert
+    } else if warmup_s > 0.0 {
+        Phase::Warmup
     } else {
         Phase::Hold
     };
@@ -363,9 +543,13 @@ fn run_trial(
     let mut pending: VecDeque<(f64, ScanMeasurement, f64, f64)> = VecDeque::with_capacity(16);
     let mut pipeline_free_s = 0.0f64;
     let mut command = TipVelocity::ZERO;
+    let mut requested = TipVelocity::ZERO;
+    let mut insertion_cmd = TipVelocity::ZERO;
+    let mut last_scan: Option<ScanMeasurement> = None;
+    let mut next_tick_s = 0.0f64;
     let dt = mocomp_twin::DT_S;
     let sample_every = ((cfg.output.sample_period_s / dt).round() as usize).max(1);
-    let n_steps = (max_len_s / dt).round() as usize;
+    let n_steps = ((max_len_s + warmup_s) / dt).round() as usize;
     let mut ref_distance = twin.truth().distance_um();
     let mut pending_event: Option<(u64, Option<f64>)> = None;
     let mut t_inject_start = f64::NAN;
@@ -385,51 +569,79 @@ fn run_trial(
         if k > 0 {
             twin.advance_to(t);
         }
-        // A completed B5-scan enters the pipeline.
+        // A completed B5-scan enters the pipeline (unless a fault drops it).
         if twin
             .poll_scan(t, &mut scan)
             .map_err(|e| ExperimentError::Runtime(e.to_string()))?
+            && !faults.drop_scan(scan.t_start_s)
         {
             segmenter
                 .segment(&scan, &mut labels)
                 .map_err(|e| ExperimentError::Runtime(e.to_string()))?;
+            faults.wrong_scan(&mut labels);
             surfaces.extract(&labels);
             let m = analyzer.analyze_timed(&surfaces, scan.seq, scan.t_mid_s(), &scan.t_bscan_s);
-            let done = pipeline_free_s.max(t) + twin.draw_processing_s();
+            let done = pipeline_free_s.max(t) + twin.draw_processing_s() + faults.latency_spike_s();
             pipeline_free_s = done;
             pending.push_back((done, m, scan.t_start_s, scan.t_end_s));
+        }
+        // Compensation starts after the warm-up.
+        if phase == Phase::Warmup && t >= warmup_s {
+            phase = Phase::Hold;
+            ref_distance = twin.truth().distance_um();
+            let robot = faults.robot(t, twin.measured(t));
+            if let Some(m) = last_scan {
+                controller.anchor(t, &m, robot);
+            }
         }
         // Processed scans reach the controller in order.
         while pending.front().is_some_and(|p| p.0 <= t) {
             let Some((done, m, t0, t1)) = pending.pop_front() else {
                 break;
             };
-            let robot = twin.measured(t);
-            let v = match phase {
-                Phase::Hold => controller.on_scan(t, &m, robot),
+            let robot = faults.robot(t, twin.measured(t));
+            requested = match phase {
+                Phase::Warmup => {
+                    controller.observe(t, &m, robot);
+                    TipVelocity::ZERO
+                }
+                Phase::Hold | Phase::Inject => controller.on_scan(t, &m, robot),
                 Phase::Insert => {
-                    let ins = insertion
-                        .as_mut()
-                        .expect("insertion controller in Insert phase");
-                    let v = ins.on_scan(&m);
+                    controller.observe(t, &m, robot);
+                    let ins = insertion.as_mut().ok_or_else(|| {
+                        ExperimentError::Runtime("insert phase without insertion controller".into())
+                    })?;
+                    insertion_cmd = ins.on_scan(&m);
                     if ins.state() == InsertionState::Reached {
                         phase = Phase::Inject;
                         outcome.inserted = true;
                         outcome.insertion_time_s = t;
                         t_inject_start = t;
                         ref_distance = twin.truth().distance_um();
-                        controller.reset();
-                        // This scan becomes the controller's first reference.
-                        let _ = controller.on_scan(t, &m, robot);
+                        controller.anchor(t, &m, robot);
+                        controller.on_tick(t, robot).unwrap_or(TipVelocity::ZERO)
+                    } else {
+                        with_feedforward(insertion_cmd, insertion_ff, controller.as_ref(), t)
                     }
-                    v
                 }
-                Phase::Inject => controller.on_scan(t, &m, robot),
                 Phase::Done => TipVelocity::ZERO,
             };
-            command = if v.is_finite() { v } else { TipVelocity::ZERO };
-            twin.command(t, command)
-                .map_err(|e| ExperimentError::Runtime(e.to_string()))?;
+            if let Some(s) = supervisor.as_mut() {
+                s.on_scan(t, &m, robot);
+            }
+            last_scan = Some(m);
+            command = send(
+                t,
+                trial,
+                requested,
+                robot,
+                &mut supervisor,
+                &mut prev_fired,
+                &mut out.interventions,
+                &mut faults,
+                &mut twin,
+                controller.as_mut(),
+            )?;
             pending_event = Some((m.seq, m.ilm_median_um));
             out.scans.push(ScanEvent {
                 trial,
@@ -440,6 +652,38 @@ fn run_trial(
                 t_processed_s: done,
                 command,
             });
+        }
+        // Commands between scans.
+        if let Some(tp) = tick_period_s {
+            if t + 1e-9 >= next_tick_s {
+                while next_tick_s <= t + 1e-9 {
+                    next_tick_s += tp;
+                }
+                let robot = faults.robot(t, twin.measured(t));
+                requested = match phase {
+                    Phase::Hold | Phase::Inject => {
+                        controller.on_tick(t, robot).unwrap_or(requested)
+                    }
+                    Phase::Insert => {
+                        with_feedforward(insertion_cmd, insertion_ff, controller.as_ref(), t)
+                    }
+                    Phase::Warmup | Phase::Done => TipVelocity::ZERO,
+                };
+                if phase != Phase::Done {
+                    command = send(
+                        t,
+                        trial,
+                        requested,
+                        robot,
+                        &mut supervisor,
+                        &mut prev_fired,
+                        &mut out.interventions,
+                        &mut faults,
+                        &mut twin,
+                        controller.as_mut(),
+                    )?;
+                }
+            }
         }
         let truth = twin.truth();
         if phase == Phase::Insert && t > timeout_s {
@@ -491,6 +735,12 @@ fn run_trial(
         }
         if phase == Phase::Done && !outcome.inserted {
             break;
+        }
+    }
+    if let Some(s) = supervisor {
+        let m = out.supervisor_counts.get_or_insert_with(BTreeMap::new);
+        for (r, n) in s.counts() {
+            *m.entry(r.name().to_string()).or_insert(0) += n;
         }
     }
     if insertion.is_some() {

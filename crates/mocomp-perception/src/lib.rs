@@ -8,7 +8,7 @@ mod surfaces;
 mod tracker;
 
 pub use classical::{ClassicalParams, ClassicalSegmenter};
-pub use oracle::OracleSegmenter;
+pub use oracle::{corrupt_scan, OracleSegmenter};
 pub use surfaces::{ScanMeasurement, SurfaceAnalyzer, Surfaces, TipEstimate};
 pub use tracker::{RetinaObservation, RetinaTracker, TrackerParams, MAX_BSCANS};
 
