@@ -12,7 +12,10 @@ use std::sync::Mutex;
 use std::time::Instant;
 
 /// The metrics compared, with how to read them.
-const FIELDS: [(&str, fn(&Metrics) -> Option<f64>); 12] = [
+/// Reads one figure of merit from a run's metrics.
+type Field = fn(&Metrics) -> Option<f64>;
+
+const FIELDS: [(&str, Field); 13] = [
     ("max_abs_error_um", |m| Some(m.max_abs_error_um)),
     ("rms_error_um", |m| Some(m.rms_error_um)),
     ("abs_drift_um", |m| Some(m.drift_um.abs())),
@@ -27,6 +30,9 @@ const FIELDS: [(&str, fn(&Metrics) -> Option<f64>); 12] = [
     ("rpe_violations", |m| m.rpe_violations.map(|v| v as f64)),
     ("insertion_failures", |m| {
         m.insertion_failures.map(|v| v as f64)
+    }),
+    ("aborted_injections", |m| {
+        m.aborted_injections.map(|v| v as f64)
     }),
     ("supervisor_interventions", |m| {
         m.supervisor_interventions.map(|v| v as f64)
@@ -148,6 +154,10 @@ pub fn run(
         }
         table.push_str(&format!("{fname:<26}"));
         for (k, c) in cols.iter().enumerate() {
+            if c.is_empty() {
+                table.push_str(&format!(" {:>24}", "—"));
+                continue;
+            }
             let (m, s) = mean_sd(c);
             let digits = if fname.ends_with("_s") || fname == "tracking_gain" {
                 3

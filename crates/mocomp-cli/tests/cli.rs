@@ -185,9 +185,12 @@ fn run_writes_outputs_and_is_deterministic() {
     ] {
         assert!(m[k].as_f64().is_some_and(f64::is_finite), "{k}: {}", m[k]);
     }
-    // ~10 B5-scans per second.
+    // ~10 B5-scans per second; the run is the warm-up, the wait for a
+    // turning point (at most 6 s) and the 4 s hold.
     let scans = m["scans"].as_u64().unwrap();
-    assert!((30..=45).contains(&scans), "{scans} scans in 4 s");
+    assert!((40..=115).contains(&scans), "{scans} scans");
+    let period = m["scan_period_mean_s"].as_f64().unwrap();
+    assert!((0.09..0.14).contains(&period), "{period}");
     assert!(m.get("injections").is_none());
 }
 
@@ -339,5 +342,116 @@ fn bad_images_exit_2() {
             d.join("o").to_str().unwrap(),
         ]),
         "no PNG, JPEG or TIFF",
+    );
+}
+
+#[test]
+fn bad_controller_and_supervisor_values_exit_2() {
+    let d = tmp("bad_predictive");
+    let out = mocomp(&[
+        "run",
+        "paper-fig4a",
+        "--controller",
+        "predictive",
+        "--print-config",
+    ]);
+    assert!(out.status.success());
+    let base = String::from_utf8(out.stdout).unwrap();
+    let cases = [
+        ("kp_per_s = 8.0", "kp_per_s = nan", "kp_per_s"),
+        (
+            "speed_max_mm_per_s = 1.0",
+            "speed_max_mm_per_s = -1.0",
+            "speed_max_mm_per_s",
+        ),
+        ("no_go_depth = 0.85", "no_go_depth = 1.5", "no_go_depth"),
+        ("no_go_depth = 0.85", "no_go_depth = -0.1", "no_go_depth"),
+        ("stale_s = 0.3", "stale_s = -0.3", "stale_s"),
+        ("meas_sd_um = 0.5", "meas_sd_um = nan", "meas_sd_um"),
+        (
+            "dropped_scan_rate = 0.0",
+            "dropped_scan_rate = 2.0",
+            "dropped_scan_rate",
+        ),
+    ];
+    for (i, (from, to, needle)) in cases.iter().enumerate() {
+        let text = base.replacen(from, to, 1);
+        assert_ne!(text, base, "`{from}` not found in the printed config");
+        let p = write(&d, &format!("c{i}.toml"), &text);
+        assert_user_error(&mocomp(&["run", &p, "--quiet"]), needle);
+    }
+}
+
+/// `compare` twice with the same seeds: byte-identical compare.json, with
+/// both controllers, per-seed and aggregated figures.
+#[test]
+fn compare_is_deterministic() {
+    let d = tmp("compare");
+    let run = |sub: &str| {
+        let o = mocomp(&[
+            "compare",
+            "paper-fig4c",
+            "--seeds",
+            "2",
+            "--duration",
+            "3",
+            "--segmenter",
+            "oracle",
+            "--quiet",
+            "--out",
+            d.join(sub).to_str().unwrap(),
+        ]);
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        std::fs::read(d.join(sub).join("compare.json")).unwrap()
+    };
+    let a = run("a");
+    assert_eq!(a, run("b"));
+    let v: serde_json::Value = serde_json::from_slice(&a).unwrap();
+    for c in ["paper", "predictive"] {
+        assert_eq!(
+            v["controllers"][c]["per_seed"].as_array().map(|x| x.len()),
+            Some(2)
+        );
+        assert!(v["controllers"][c]["aggregate"]["rms_error_um"]["mean"]
+            .as_f64()
+            .is_some());
+    }
+    assert!(d.join("a").join("compare.png").exists());
+}
+
+/// A predictive run writes the supervisor log and its counts.
+#[test]
+fn predictive_run_reports_supervisor_interventions() {
+    let d = tmp("predictive_run");
+    let o = mocomp(&[
+        "run",
+        "paper-fig4b",
+        "--controller",
+        "predictive",
+        "--segmenter",
+        "oracle",
+        "--duration",
+        "5",
+        "--quiet",
+        "--out",
+        d.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let m: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(d.join("metrics.json")).unwrap()).unwrap();
+    assert_eq!(m["controller"], "predictive");
+    let total = m["supervisor_interventions"].as_u64().unwrap();
+    let by: u64 = m["supervisor_by_reason"]
+        .as_object()
+        .unwrap()
+        .values()
+        .map(|v| v.as_u64().unwrap())
+        .sum();
+    assert_eq!(total, by);
+    let log = std::fs::read_to_string(d.join("supervisor.csv")).unwrap();
+    assert_eq!(
+        log.lines().count() as u64,
+        total + 1,
+        "one line per intervention plus the header"
     );
 }

@@ -34,8 +34,15 @@ const N: usize = 3 + MAX_BSCANS - 1;
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct EstimatorParams {
-    /// White-jerk power spectral density, um^2/s^5.
-    pub jerk_psd: f64,
+    /// White-jerk power spectral densities of the model bank, um^2/s^5
+    /// (smooth stage sinusoids .. heartbeats).
+    pub jerk_psd: [f64; MODELS],
+    /// Oscillation period of each model, s (0: purely kinematic). A model
+    /// with period T has `da/dt = -(2 pi / T)^2 v + jerk`: a sinusoid at
+    /// T is then predicted exactly, however far ahead.
+    pub period_s: [f64; MODELS],
+    /// Per-sample forgetting factor of the models' likelihood scores.
+    pub score_forgetting: f64,
     /// Measurement noise SD of one B-scan sample, um.
     pub meas_sd_um: f64,
     /// Random-walk PSD of the per-B-scan offsets, um^2/s.
@@ -53,7 +60,11 @@ pub struct EstimatorParams {
 impl Default for EstimatorParams {
     fn default() -> Self {
         Self {
-            jerk_psd: 1.0e5,
+            jerk_psd: [
+                1.0e4, 1.0e6, 1.0e8, 1e5, 1e5, 1e5, 1e5, 1e5, 1e5, 1e7, 1e7, 1e7,
+            ],
+            period_s: [0.0, 0.0, 0.0, 5.0, 3.0, 2.0, 1.4, 1.0, 0.7, 5.0, 2.0, 1.0],
+            score_forgetting: 0.98,
             meas_sd_um: 0.5,
             offset_psd: 0.01,
             offset_prior_um: 15.0,
@@ -67,7 +78,20 @@ impl Default for EstimatorParams {
 impl EstimatorParams {
     /// Checks ranges; names the offending field.
     pub fn validate(&self) -> Result<(), ControlError> {
-        check("estimator.jerk_psd", self.jerk_psd, 1e-6, 1e12)?;
+        for q in self.jerk_psd {
+            check("estimator.jerk_psd", q, 1e-6, 1e12)?;
+        }
+        for t in self.period_s {
+            if t != 0.0 {
+                check("estimator.period_s", t, 0.05, 600.0)?;
+            }
+        }
+        check(
+            "estimator.score_forgetting",
+            self.score_forgetting,
+            0.0,
+            0.9999,
+        )?;
         check("estimator.meas_sd_um", self.meas_sd_um, 1e-3, 100.0)?;
         check("estimator.offset_psd", self.offset_psd, 0.0, 1e6)?;
         check("estimator.offset_prior_um", self.offset_prior_um, 1e-3, 1e4)?;
@@ -83,6 +107,8 @@ impl EstimatorParams {
 }
 
 struct Model {
+    /// Angular frequency (0: kinematic).
+    w: f64,
     q: f64,
     qb: f64,
 }
@@ -93,9 +119,21 @@ impl ProcessModel<N> for Model {
         for (i, row) in f.iter_mut().enumerate() {
             row[i] = 1.0;
         }
-        f[0][1] = dt;
-        f[0][2] = 0.5 * dt * dt;
-        f[1][2] = dt;
+        if self.w > 0.0 {
+            // exp(A dt) for r' = v, v' = a, a' = -w^2 v.
+            let (sn, cs) = (self.w * dt).sin_cos();
+            let w = self.w;
+            f[0][1] = sn / w;
+            f[0][2] = (1.0 - cs) / (w * w);
+            f[1][1] = cs;
+            f[1][2] = sn / w;
+            f[2][1] = -w * sn;
+            f[2][2] = cs;
+        } else {
+            f[0][1] = dt;
+            f[0][2] = 0.5 * dt * dt;
+            f[1][2] = dt;
+        }
         f
     }
     fn process_noise(&self, dt: f64) -> [[f64; N]; N] {
@@ -127,11 +165,19 @@ pub struct ScanUpdate {
     pub initialised: bool,
 }
 
-/// The retinal motion estimator (see the module docs).
+/// Models in the bank (see `jerk_psd`).
+pub const MODELS: usize = 12;
+
+/// The retinal motion estimator (see the module docs): a bank of
+/// [`MODELS`] filters that differ only in their jerk PSD; the one with the
+/// best recent likelihood predicts.
 pub struct RetinaEstimator {
     p: EstimatorParams,
-    model: Model,
-    kf: Option<Kalman<N>>,
+    models: [Model; MODELS],
+    kf: Option<[Kalman<N>; MODELS]>,
+    /// Exponentially forgotten negative log-likelihood per model.
+    score: [f64; MODELS],
+    best: usize,
     t_s: f64,
     rejected_scans: u32,
 }
@@ -142,11 +188,18 @@ impl RetinaEstimator {
         p.validate()?;
         Ok(Self {
             p,
-            model: Model {
-                q: p.jerk_psd,
+            models: std::array::from_fn(|i| Model {
+                w: if p.period_s[i] > 0.0 {
+                    std::f64::consts::TAU / p.period_s[i]
+                } else {
+                    0.0
+                },
+                q: p.jerk_psd[i],
                 qb: p.offset_psd,
-            },
+            }),
             kf: None,
+            score: [0.0; MODELS],
+            best: 0,
             t_s: f64::NAN,
             rejected_scans: 0,
         })
@@ -155,6 +208,8 @@ impl RetinaEstimator {
     /// Forgets everything.
     pub fn reset(&mut self) {
         self.kf = None;
+        self.score = [0.0; MODELS];
+        self.best = 0;
         self.t_s = f64::NAN;
         self.rejected_scans = 0;
     }
@@ -169,14 +224,31 @@ impl RetinaEstimator {
         self.t_s
     }
 
+    /// Index of the model in use (0 = smoothest).
+    pub fn model_in_use(&self) -> usize {
+        self.best
+    }
+
+    /// (Re-)initialises on a sample of B-scan `b`, keeping learnt per-B-scan
+    /// offsets when there are any.
     fn init(&mut self, t: f64, b: usize, z: f64) {
+        let old = self.kf.map(|k| k[self.best]);
         let mut var = [self.p.offset_prior_um.powi(2); N];
-        var[0] = self.p.meas_sd_um.powi(2) + self.p.offset_prior_um.powi(2) * (b > 0) as u8 as f64;
+        let mut x = [0.0; N];
+        if let Some(o) = old {
+            for i in 3..N {
+                x[i] = o.x[i];
+                var[i] = o.p[i][i];
+            }
+        }
+        let bias = if b > 0 { x[2 + b] } else { 0.0 };
+        x[0] = z - bias;
+        var[0] = self.p.meas_sd_um.powi(2) + if b > 0 { var[2 + b] } else { 0.0 };
         var[1] = 150.0f64.powi(2);
         var[2] = 2000.0f64.powi(2);
-        let mut x = [0.0; N];
-        x[0] = z;
-        self.kf = Some(Kalman::new(x, var));
+        let k = Kalman::new(x, var);
+        self.kf = Some([k; MODELS]);
+        self.score = [0.0; MODELS];
         self.t_s = t;
     }
 
@@ -184,9 +256,11 @@ impl RetinaEstimator {
     pub fn update(&mut self, obs: &RetinaObservation) -> ScanUpdate {
         let mut u = ScanUpdate::default();
         let r = self.p.meas_sd_um.powi(2);
+        let lambda = self.p.score_forgetting;
+        let gate = self.p.gate_sigmas;
         let mut pending_init = false;
         for (b, t, z, _cols) in obs.samples() {
-            let Some(kf) = self.kf.as_mut() else {
+            let Some(kfs) = self.kf.as_mut() else {
                 self.init(t, b, z);
                 u.initialised = true;
                 u.accepted += 1;
@@ -197,21 +271,38 @@ impl RetinaEstimator {
                 u.rejected += 1;
                 continue;
             }
-            kf.predict(&self.model, t - self.t_s);
-            self.t_s = t;
             let mut h = [0.0; N];
             h[0] = 1.0;
             if b > 0 {
                 h[2 + b] = 1.0;
             }
-            match kf.update(&h, z, r, self.p.gate_sigmas, self.p.gate_floor_um) {
-                Update::Accepted { .. } => u.accepted += 1,
-                Update::Rejected { .. } => u.rejected += 1,
+            let mut verdict = [false; MODELS];
+            for (i, kf) in kfs.iter_mut().enumerate() {
+                kf.predict(&self.models[i], t - self.t_s);
+                let res = kf.update(&h, z, r, gate, self.p.gate_floor_um);
+                let (nu, sd, ok) = match res {
+                    Update::Accepted { innovation, sd } => (innovation, sd, true),
+                    Update::Rejected { innovation, sd } => (innovation, sd, false),
+                };
+                let nis = if ok { (nu / sd).powi(2) } else { gate * gate };
+                let nll = nis + 2.0 * sd.max(1e-6).ln();
+                self.score[i] = lambda * self.score[i] + if nll.is_finite() { nll } else { 1e3 };
+                verdict[i] = ok;
+                if !kf.is_finite() {
+                    pending_init = true;
+                }
             }
-            if !kf.is_finite() {
-                pending_init = true;
+            self.t_s = t;
+            if verdict[self.best] {
+                u.accepted += 1;
+            } else {
+                u.rejected += 1;
             }
         }
+        // The model with the best recent likelihood predicts.
+        self.best = (0..MODELS)
+            .min_by(|&a, &b| self.score[a].total_cmp(&self.score[b]))
+            .unwrap_or(0);
         if u.accepted == 0 && u.rejected > 0 {
             self.rejected_scans += 1;
         } else if u.accepted > 0 {
@@ -219,22 +310,23 @@ impl RetinaEstimator {
         }
         if pending_init || self.rejected_scans >= self.p.reacquire_after {
             // Re-acquire on this scan's data.
-            self.kf = None;
             self.rejected_scans = 0;
             let mut first = true;
             for (b, t, z, _) in obs.samples() {
                 if first {
                     self.init(t, b, z);
                     first = false;
-                } else if let Some(kf) = self.kf.as_mut() {
-                    kf.predict(&self.model, t - self.t_s);
-                    self.t_s = t;
+                } else if let Some(kfs) = self.kf.as_mut() {
                     let mut h = [0.0; N];
                     h[0] = 1.0;
                     if b > 0 {
                         h[2 + b] = 1.0;
                     }
-                    kf.update(&h, z, r, f64::INFINITY, f64::INFINITY);
+                    for (i, kf) in kfs.iter_mut().enumerate() {
+                        kf.predict(&self.models[i], t - self.t_s);
+                        kf.update(&h, z, r, f64::INFINITY, f64::INFINITY);
+                    }
+                    self.t_s = t;
                 }
             }
             u.initialised = !first;
@@ -245,15 +337,40 @@ impl RetinaEstimator {
     /// Predicted displacement and velocity of the retina (B-scan 0's frame)
     /// at time `t_s` (um, um/s), without changing the filter.
     pub fn predict(&self, t_s: f64) -> Option<(f64, f64)> {
-        let kf = self.kf.as_ref()?;
+        let kf = self.kf.as_ref()?[self.best];
         let dt = (t_s - self.t_s).max(0.0);
-        let x = kf.propagated(&self.model, dt);
+        let x = kf.propagated(&self.models[self.best], dt);
         Some((x[0], x[1]))
+    }
+
+    /// Like [`RetinaEstimator::predict`], but extrapolates only as far as
+    /// the displacement's standard deviation stays within `sd_max_um`
+    /// (checked every 10 ms); returns `(r, v, confident)`, with the velocity
+    /// zeroed when the prediction had to stop short (coast, then hold).
+    pub fn predict_confident(&self, t_s: f64, sd_max_um: f64) -> Option<(f64, f64, bool)> {
+        let kf = self.kf.as_ref()?[self.best];
+        let m = &self.models[self.best];
+        let dt = (t_s - self.t_s).max(0.0);
+        let limit = sd_max_um * sd_max_um;
+        if kf.propagated_var(m, dt, 0) <= limit {
+            let x = kf.propagated(m, dt);
+            return Some((x[0], x[1], true));
+        }
+        let mut ok = 0.0;
+        let mut step = 0.01;
+        while step < dt && kf.propagated_var(m, step, 0) <= limit {
+            ok = step;
+            step += 0.01;
+        }
+        let x = kf.propagated(m, ok);
+        Some((x[0], 0.0, false))
     }
 
     /// Standard deviation of the displacement estimate now (um).
     pub fn position_sd_um(&self) -> Option<f64> {
-        self.kf.as_ref().map(|k| k.p[0][0].max(0.0).sqrt())
+        self.kf
+            .as_ref()
+            .map(|k| k[self.best].p[0][0].max(0.0).sqrt())
     }
 }
 
@@ -347,7 +464,20 @@ mod tests {
     #[test]
     fn bad_parameters_are_rejected() {
         let p = EstimatorParams {
-            jerk_psd: f64::NAN,
+            jerk_psd: [
+                1e4,
+                f64::NAN,
+                1e8,
+                1e5,
+                1e5,
+                1e5,
+                1e5,
+                1e5,
+                1e5,
+                1e7,
+                1e7,
+                1e7,
+            ],
             ..Default::default()
         };
         assert!(RetinaEstimator::new(p).is_err());

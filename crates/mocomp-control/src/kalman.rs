@@ -64,6 +64,26 @@ impl<const N: usize> Kalman<N> {
         y
     }
 
+    /// Variance of state `i` after propagating by `dt_s` (the filter is
+    /// not changed).
+    pub fn propagated_var<M: ProcessModel<N>>(&self, m: &M, dt_s: f64, i: usize) -> f64 {
+        let f = m.transition(dt_s);
+        let q = m.process_noise(dt_s);
+        let fi = &f[i];
+        let mut v = q[i][i];
+        for a in 0..N {
+            if fi[a] == 0.0 {
+                continue;
+            }
+            let mut s = 0.0;
+            for b in 0..N {
+                s += self.p[a][b] * fi[b];
+            }
+            v += fi[a] * s;
+        }
+        v
+    }
+
     /// Time update over `dt_s >= 0`.
     pub fn predict<M: ProcessModel<N>>(&mut self, m: &M, dt_s: f64) {
         if dt_s <= 0.0 {

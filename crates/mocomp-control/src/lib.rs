@@ -8,7 +8,7 @@ mod paper;
 mod predictive;
 mod supervisor;
 
-pub use estimator::{EstimatorParams, RetinaEstimator, ScanUpdate};
+pub use estimator::{EstimatorParams, RetinaEstimator, ScanUpdate, MODELS};
 pub use insertion::{InsertionController, InsertionParams, InsertionState};
 pub use kalman::{Kalman, ProcessModel, Update};
 pub use paper::{PaperController, PaperParams};

@@ -29,6 +29,8 @@ use mocomp_core::{TipPosition, TipVelocity, UM_PER_MM};
 use mocomp_perception::ScanMeasurement;
 use serde::{Deserialize, Serialize};
 
+const FFW: f64 = 1.0;
+
 /// Parameters of the predictive controller.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -55,6 +57,11 @@ pub struct PredictiveParams {
     pub image_correction_per_s: f64,
     /// Command period at the robot (between scans too), s.
     pub command_period_s: f64,
+    /// Weight of the predicted acceleration in the velocity feedforward.
+    pub ff_accel_weight: f64,
+    /// Extrapolate the retina only while its predicted SD stays below this
+    /// (um); beyond, hold the last confident prediction.
+    pub coast_sd_max_um: f64,
     /// Add the predicted retinal velocity to the insertion controller's
     /// command while inserting.
     pub insertion_feedforward: bool,
@@ -69,11 +76,13 @@ impl Default for PredictiveParams {
             integral_max_um_per_s: 20.0,
             horizon_s: 0.05,
             speed_max_mm_per_s: 1.0,
-            accel_max_mm_per_s2: 4.0,
+            accel_max_mm_per_s2: 5.0,
             coast_max_s: 0.6,
             dead_reckon_max_s: 0.2,
             image_correction_per_s: 0.0,
             command_period_s: 0.01,
+            ff_accel_weight: FFW,
+            coast_sd_max_um: 15.0,
             insertion_feedforward: true,
         }
     }
@@ -190,9 +199,11 @@ impl PredictiveController {
             return self.stop(now_s);
         }
         let h = self.p.horizon_s;
-        let (Some((r_now, _)), Some((r_h, v_h))) =
-            (self.est.predict(now_s), self.est.predict(now_s + h))
-        else {
+        let sd = self.p.coast_sd_max_um;
+        let (Some((r_now, v_now, _)), Some((r_h, v_h, _))) = (
+            self.est.predict_confident(now_s, sd),
+            self.est.predict_confident(now_s + h, sd),
+        ) else {
             return self.stop(now_s);
         };
         let k = *self.anchor_um.get_or_insert(r_now - z_robot);
@@ -207,7 +218,13 @@ impl PredictiveController {
             let lim = self.p.integral_max_um_per_s / self.p.ki_per_s2;
             self.integral_um = (self.integral_um + e * dt).clamp(-lim, lim);
         }
-        let mut v = v_h + self.p.kp_per_s * e + self.p.ki_per_s2 * self.integral_um;
+        // Velocity feedforward: the acceleration term over the horizon is
+        // weighted by `ff_accel_weight` (0: velocity now, 1: full
+        // extrapolation); a white-jerk model's acceleration is the noisiest
+        // state, and over-extrapolating it overshoots on sharp heartbeats.
+        let w = self.p.ff_accel_weight;
+        let v_ff = v_now + w * (v_h - v_now);
+        let mut v = v_ff + self.p.kp_per_s * e + self.p.ki_per_s2 * self.integral_um;
         let vmax = self.p.speed_max_mm_per_s * UM_PER_MM;
         let amax = self.p.accel_max_mm_per_s2 * UM_PER_MM;
         if dt > 0.0 {

@@ -70,6 +70,11 @@ impl Reason {
     fn bit(self) -> u8 {
         1 << (self as u8)
     }
+    /// This reason's bit in the `fired` set returned by
+    /// [`Supervisor::filter`].
+    pub fn bit_mask(self) -> u8 {
+        self.bit()
+    }
 }
 
 /// Supervisor parameters.
@@ -86,6 +91,7 @@ pub struct SupervisorParams {
     pub coast_scans: u32,
     pub no_go_depth: f64,
     pub retina_speed_bound_um_per_s: f64,
+    pub min_retina_speed_um_per_s: f64,
     pub jump_margin_um: f64,
     pub horizon_s: f64,
     pub speed_max_mm_per_s: f64,
@@ -104,11 +110,12 @@ impl Default for SupervisorParams {
             min_ilm_coverage: 0.05,
             coast_scans: 3,
             no_go_depth: 0.85,
-            retina_speed_bound_um_per_s: 150.0,
-            jump_margin_um: 15.0,
+            retina_speed_bound_um_per_s: 600.0,
+            min_retina_speed_um_per_s: 50.0,
+            jump_margin_um: 30.0,
             horizon_s: 0.1,
             speed_max_mm_per_s: 1.0,
-            accel_max_mm_per_s2: 5.0,
+            accel_max_mm_per_s2: 6.0,
         }
     }
 }
@@ -154,6 +161,12 @@ impl SupervisorParams {
             0.0,
             1e5,
         )?;
+        check(
+            "supervisor.min_retina_speed_um_per_s",
+            self.min_retina_speed_um_per_s,
+            0.0,
+            self.retina_speed_bound_um_per_s,
+        )?;
         check("supervisor.jump_margin_um", self.jump_margin_um, 0.0, 1e4)?;
         check("supervisor.horizon_s", self.horizon_s, 1e-3, 10.0)?;
         check(
@@ -197,6 +210,8 @@ pub struct Supervisor {
     robot_z_um: Option<f64>,
     /// (time, median ILM) of the last good scan.
     last_good: Option<(f64, f64)>,
+    /// Recent peak retinal speed seen between good scans (decaying max).
+    observed_speed: Option<f64>,
 }
 
 impl Supervisor {
@@ -215,6 +230,7 @@ impl Supervisor {
             counts: [0; 7],
             robot_z_um: None,
             last_good: None,
+            observed_speed: None,
         })
     }
 
@@ -245,6 +261,14 @@ impl Supervisor {
             (None, _) => false,
         };
         let good = enough && plausible;
+        if let (true, Some(z), Some((t0, z0))) = (good, m.ilm_median_um, self.last_good) {
+            let dt = (m.t_mid_s - t0).abs();
+            if dt > 1e-3 {
+                let speed = (z - z0).abs() / dt;
+                self.observed_speed =
+                    Some(self.observed_speed.map_or(speed, |o| speed.max(o * 0.99)));
+            }
+        }
         if good {
             self.last_valid_t_s = now_s;
             self.bad_scans = 0;
@@ -334,7 +358,9 @@ impl Supervisor {
                 f.depth_um + (z - f.robot_z_um) + self.p.retina_speed_bound_um_per_s * since;
             let limit = self.p.no_go_depth * f.thickness_um;
             let h = self.p.horizon_s;
-            let vmax_down_um = (limit - depth_now) / h - self.p.retina_speed_bound_um_per_s;
+            // depth_now already assumes the worst retinal motion since the
+            // fix; over the horizon the tip may then move at most this fast.
+            let vmax_down_um = (limit - depth_now) / h;
             let vz_um = v.vz_mm_per_s * UM_PER_MM;
             if vz_um > vmax_down_um && depth_now > -50.0 {
                 fired |= Reason::NoGoDepth.bit();
@@ -533,7 +559,7 @@ mod tests {
             },
             robot(0.01, 0.0),
         );
-        assert!((v.vz_mm_per_s - 0.95).abs() < 1e-9, "{v:?}");
+        assert!((v.vz_mm_per_s - 0.94).abs() < 1e-9, "{v:?}");
         assert!(Supervisor::reasons(f).any(|r| r == Reason::AccelLimit));
         let (v, f) = s.filter(
             0.02,

@@ -65,6 +65,9 @@ pub enum TaskConfig {
         /// distance and all errors count from then.
         #[serde(default = "default_warmup")]
         warmup_s: f64,
+        /// When compensation engages after the warm-up.
+        #[serde(default)]
+        engage: Engage,
     },
     /// Paper experiment 2: insert, then compensate while injecting.
     Injection {
@@ -89,6 +92,20 @@ pub enum TaskConfig {
     },
 }
 
+/// When compensation engages after the warm-up (the same rule for every
+/// controller: it only uses the measured median ILM).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Engage {
+    /// At the first turning point of the measured retina motion (the
+    /// scan-to-scan median-ILM change reverses sign), as a surgeon engages
+    /// at end-expiration: no catch-up transient. At most 6 s after warm-up.
+    #[default]
+    AtTurningPoint,
+    /// As soon as the warm-up ends.
+    Immediately,
+}
+
 /// Controller selection.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(tag = "kind", rename_all = "snake_case", deny_unknown_fields)]
@@ -107,7 +124,7 @@ pub enum ControllerConfig {
         threshold_um: f64,
     },
     /// The predictive, drift-free controller (docs/control.md).
-    Predictive(PredictiveParams),
+    Predictive(Box<PredictiveParams>),
 }
 
 fn one() -> f64 {
@@ -303,6 +320,7 @@ impl ExperimentConfig {
             TaskConfig::HoldDistance {
                 start_height_um,
                 warmup_s,
+                ..
             } => {
                 pair("task.start_height_um", *start_height_um, 0.0, 2000.0)?;
                 num("task.warmup_s", *warmup_s, 0.0, 600.0)?;

@@ -8,7 +8,10 @@ pub mod output;
 pub mod presets;
 pub mod runner;
 
-pub use config::{ControllerConfig, ExperimentConfig, SegmenterConfig, TaskConfig};
+pub use config::{
+    ControllerConfig, Engage, ExperimentConfig, FaultConfig, SegmenterConfig, SupervisorConfig,
+    TaskConfig,
+};
 pub use metrics::Metrics;
 pub use runner::{run, Phase, RunResult, Sample, ScanEvent, TrialOutcome};
 

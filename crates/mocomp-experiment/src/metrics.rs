@@ -40,6 +40,9 @@ pub struct Metrics {
     pub rpe_violations: Option<usize>,
     #[serde(skip_serializing_if = "Option::is_none")]
     pub insertion_failures: Option<usize>,
+    /// Injections aborted by a supervisor retraction (pump stopped).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub aborted_injections: Option<usize>,
     /// Supervisor interventions (episodes), supervised runs only.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub supervisor_interventions: Option<u64>,

@@ -68,11 +68,11 @@ pub fn scans_csv(r: &RunResult) -> String {
 
 /// `trials.csv`: one row per injection.
 pub fn trials_csv(r: &RunResult) -> String {
-    let mut s = String::from("trial,inserted,insertion_time_s,success,vitreous,rpe_violation,min_relative_depth,max_relative_depth\n");
+    let mut s = String::from("trial,inserted,insertion_time_s,success,vitreous,rpe_violation,min_relative_depth,max_relative_depth,aborted\n");
     for t in &r.trials {
         let _ = writeln!(
             s,
-            "{},{},{},{},{},{},{},{}",
+            "{},{},{},{},{},{},{},{},{}",
             t.trial,
             t.inserted,
             opt(Some(t.insertion_time_s), 3),
@@ -81,6 +81,7 @@ pub fn trials_csv(r: &RunResult) -> String {
             t.rpe_violation,
             opt(Some(t.min_relative_depth), 4),
             opt(Some(t.max_relative_depth), 4),
+            t.aborted,
         );
     }
     s

@@ -4,6 +4,10 @@ use crate::{ExperimentConfig, ExperimentError};
 
 /// (name, TOML text) of every preset.
 pub const PRESETS: &[(&str, &str)] = &[
+    (
+        "faults-campaign",
+        include_str!("../presets/faults-campaign.toml"),
+    ),
     ("paper-fig4a", include_str!("../presets/paper-fig4a.toml")),
     ("paper-fig4b", include_str!("../presets/paper-fig4b.toml")),
     ("paper-fig4c", include_str!("../presets/paper-fig4c.toml")),

@@ -3,12 +3,14 @@
 //! latency comes from the twin's timing model (never from the wall clock, so
 //! runs are bit-reproducible).
 
-use crate::config::{ControllerConfig, ExperimentConfig, FaultConfig, SegmenterConfig, TaskConfig};
+use crate::config::{
+    ControllerConfig, Engage, ExperimentConfig, FaultConfig, SegmenterConfig, TaskConfig,
+};
 use crate::metrics::{lag_and_gain, max_and_rms, period_stats, Metrics};
 use crate::ExperimentError;
 use mocomp_control::{
     Controller, InsertionController, InsertionParams, InsertionState, PaperController, PaperParams,
-    PredictiveController, Supervisor,
+    PredictiveController, Reason, Supervisor,
 };
 use mocomp_core::{B5Scan, LabelMap, Rng, ScanSource, TipPosition, TipRobot, TipVelocity};
 use mocomp_perception::{
@@ -93,6 +95,9 @@ pub struct TrialOutcome {
     pub rpe_violation: bool,
     pub min_relative_depth: f64,
     pub max_relative_depth: f64,
+    /// The supervisor retracted during the injection: the pump was stopped
+    /// and the injection aborted (neither a success nor a vitreous one).
+    pub aborted: bool,
 }
 
 /// A supervisor intervention (logged when a rule becomes active).
@@ -157,7 +162,7 @@ fn make_controller(
             Ok(Box::new(c))
         }
         ControllerConfig::Predictive(p) => Ok(Box::new(
-            PredictiveController::new(*p).map_err(|e| ExperimentError::Config(e.to_string()))?,
+            PredictiveController::new(**p).map_err(|e| ExperimentError::Config(e.to_string()))?,
         )),
     }
 }
@@ -291,6 +296,7 @@ pub fn run(
         m.vitreous_injections = Some(t.iter().filter(|r| r.vitreous).count());
         m.rpe_violations = Some(t.iter().filter(|r| r.rpe_violation).count());
         m.insertion_failures = Some(t.iter().filter(|r| !r.inserted).count());
+        m.aborted_injections = Some(t.iter().filter(|r| r.aborted).count());
     }
     if let Some(c) = &out.supervisor_counts {
         m.supervisor_interventions = Some(c.values().sum());
@@ -329,6 +335,7 @@ fn empty_metrics(cfg: &ExperimentConfig) -> Metrics {
         insertion_failures: None,
         supervisor_interventions: None,
         supervisor_by_reason: None,
+        aborted_injections: None,
     }
 }
 
@@ -471,10 +478,16 @@ fn run_trial(
         } => (start_height_um[0], start_height_um[1]),
     };
     twin.place_tip_above_ilm(rng.range(lo, hi));
-    let warmup_s = match &cfg.task {
-        TaskConfig::HoldDistance { warmup_s, .. } => *warmup_s,
-        TaskConfig::Injection { .. } => 0.0,
+    let (warmup_s, engage) = match &cfg.task {
+        TaskConfig::HoldDistance {
+            warmup_s, engage, ..
+        } => (*warmup_s, *engage),
+        TaskConfig::Injection { .. } => (0.0, Engage::Immediately),
     };
+    // Last two non-zero scan-to-scan median-ILM changes (engagement rule).
+    let mut engage_prev_ilm: Option<f64> = None;
+    let mut engage_last_delta = 0.0f64;
+    let mut engage_now = false;
     let mut insertion = match &cfg.task {
         TaskConfig::HoldDistance { .. } => None,
         TaskConfig::Injection {
@@ -549,7 +562,17 @@ fn run_trial(
     let mut next_tick_s = 0.0f64;
     let dt = mocomp_twin::DT_S;
     let sample_every = ((cfg.output.sample_period_s / dt).round() as usize).max(1);
-    let n_steps = ((max_len_s + warmup_s) / dt).round() as usize;
+    let engage_max_s = if warmup_s > 0.0 && engage == Engage::AtTurningPoint {
+        6.0
+    } else {
+        0.0
+    };
+    let n_steps = ((max_len_s + warmup_s + engage_max_s) / dt).round() as usize;
+    let mut t_engage = if phase == Phase::Hold {
+        0.0
+    } else {
+        f64::INFINITY
+    };
     let mut ref_distance = twin.truth().distance_um();
     let mut pending_event: Option<(u64, Option<f64>)> = None;
     let mut t_inject_start = f64::NAN;
@@ -562,6 +585,7 @@ fn run_trial(
         rpe_violation: false,
         min_relative_depth: f64::INFINITY,
         max_relative_depth: f64::NEG_INFINITY,
+        aborted: false,
     };
     let progress_every = (n_steps / 200).max(1);
     for k in 0..=n_steps {
@@ -586,8 +610,13 @@ fn run_trial(
             pending.push_back((done, m, scan.t_start_s, scan.t_end_s));
         }
         // Compensation starts after the warm-up.
-        if phase == Phase::Warmup && t >= warmup_s {
+        let engage_due = match engage {
+            Engage::Immediately => true,
+            Engage::AtTurningPoint => engage_now || t >= warmup_s + engage_max_s,
+        };
+        if phase == Phase::Warmup && t >= warmup_s && engage_due {
             phase = Phase::Hold;
+            t_engage = t;
             ref_distance = twin.truth().distance_um();
             let robot = faults.robot(t, twin.measured(t));
             if let Some(m) = last_scan {
@@ -603,6 +632,16 @@ fn run_trial(
             requested = match phase {
                 Phase::Warmup => {
                     controller.observe(t, &m, robot);
+                    if let (Some(z), Some(z0)) = (m.ilm_median_um, engage_prev_ilm) {
+                        let d = z - z0;
+                        if d != 0.0 {
+                            if t >= warmup_s && d * engage_last_delta < 0.0 {
+                                engage_now = true;
+                            }
+                            engage_last_delta = d;
+                        }
+                    }
+                    engage_prev_ilm = m.ilm_median_um.or(engage_prev_ilm);
                     TipVelocity::ZERO
                 }
                 Phase::Hold | Phase::Inject => controller.on_scan(t, &m, robot),
@@ -691,6 +730,11 @@ fn run_trial(
             twin.command(t, TipVelocity::ZERO).ok();
             command = TipVelocity::ZERO;
         }
+        // A supervisor retraction stops the pump: the injection is aborted.
+        if phase == Phase::Inject && prev_fired & Reason::Retract.bit_mask() != 0 {
+            outcome.aborted = true;
+            phase = Phase::Done;
+        }
         if phase == Phase::Inject {
             let d = truth.relative_depth();
             outcome.min_relative_depth = outcome.min_relative_depth.min(d);
@@ -736,6 +780,9 @@ fn run_trial(
         if phase == Phase::Done && !outcome.inserted {
             break;
         }
+        if phase == Phase::Hold && t >= t_engage + max_len_s - 1e-9 {
+            break;
+        }
     }
     if let Some(s) = supervisor {
         let m = out.supervisor_counts.get_or_insert_with(BTreeMap::new);
@@ -744,7 +791,8 @@ fn run_trial(
         }
     }
     if insertion.is_some() {
-        outcome.success = outcome.inserted && !outcome.vitreous && !outcome.rpe_violation;
+        outcome.success =
+            outcome.inserted && !outcome.aborted && !outcome.vitreous && !outcome.rpe_violation;
         Ok(Some(outcome))
     } else {
         Ok(None)

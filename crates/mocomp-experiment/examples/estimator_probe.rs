@@ -1,0 +1,74 @@
+//! Open-loop probe of the retina tracker and estimator on a preset's motion
+//! (oracle labels, robot still): prediction error against the twin's truth,
+//! and the estimator's cost per scan.
+//! `cargo run --release -p mocomp-experiment --example estimator_probe -- physio-seated`
+use mocomp_control::{EstimatorParams, RetinaEstimator};
+use mocomp_core::{B5Scan, LabelMap, ScanSource};
+use mocomp_perception::{OracleSegmenter, Segmenter, SurfaceAnalyzer, Surfaces};
+use mocomp_twin::{Motion, Twin};
+use std::time::Instant;
+
+fn main() {
+    let name = std::env::args()
+        .nth(1)
+        .unwrap_or_else(|| "paper-fig4a".into());
+    let q: Option<f64> = std::env::args().nth(2).and_then(|s| s.parse().ok());
+    let cfg = mocomp_experiment::presets::preset(&name).expect("preset");
+    let g = cfg.twin.geometry;
+    let motion = Motion::new(&cfg.motion, 1, 40.0).unwrap();
+    let mut twin = Twin::new(&cfg.twin, motion, 1, false).unwrap();
+    twin.place_tip_above_ilm(300.0);
+    let mut scan = B5Scan::allocate(&g, true);
+    let mut labels: Vec<LabelMap> = (0..g.n_bscans)
+        .map(|_| LabelMap::zeros(g.a_scans, g.rows))
+        .collect();
+    let mut seg = OracleSegmenter::new(0.0, 1);
+    let mut surf = Surfaces::new(g.n_bscans, g.a_scans);
+    let mut an = SurfaceAnalyzer::new(&g, 1);
+    let mut p = EstimatorParams::default();
+    if let Some(q) = q {
+        p.jerk_psd = [q; mocomp_control::MODELS];
+    }
+    let mut est = RetinaEstimator::new(p).unwrap();
+    let (mut v2, mut vworst) = (0.0, 0.0f64);
+    let (mut z0, mut t) = (None, 0.0);
+    let (mut worst, mut s2, mut n, mut rej, mut cost) = (0.0f64, 0.0, 0.0, 0, 0.0);
+    let mut models = [0usize; mocomp_control::MODELS];
+    while t < 40.0 {
+        t += 0.001;
+        twin.advance_to(t);
+        if twin.poll_scan(t, &mut scan).unwrap() {
+            seg.segment(&scan, &mut labels).unwrap();
+            surf.extract(&labels);
+            let m = an.analyze_timed(&surf, scan.seq, scan.t_mid_s(), &scan.t_bscan_s);
+            let c = Instant::now();
+            let u = est.update(&m.retina);
+            cost += c.elapsed().as_secs_f64();
+            rej += u.rejected;
+            let truth = twin.truth().ilm_under_tip_um;
+            let zb = *z0.get_or_insert(truth - est.predict(t).unwrap().0);
+            let e = est.predict(t).unwrap().0 + zb - truth;
+            if t > 5.0 {
+                let vt = twin.motion().v_um_per_s(t + 0.05);
+                let ve = est.predict(t + 0.05).unwrap().1 - vt;
+                v2 += ve * ve;
+                vworst = vworst.max(ve.abs());
+                worst = worst.max(e.abs());
+                s2 += e * e;
+                n += 1.0;
+                models[est.model_in_use()] += 1;
+            }
+        }
+    }
+    println!(
+        "velocity at +0.05 s: RMS error {:.1} um/s, worst {:.1} um/s",
+        (v2 / n).sqrt(),
+        vworst
+    );
+    println!(
+        "{name}: estimate-now error RMS {:.2} um, worst {:.2} um; rejected samples {rej}; model use {models:?}; estimator {:.3} ms/scan",
+        (s2 / n).sqrt(),
+        worst,
+        1e3 * cost / (n + 1.0)
+    );
+}
