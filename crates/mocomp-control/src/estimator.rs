@@ -23,12 +23,18 @@
 //! rejected the filter re-initialises on the new data (the motion really
 //! changed).
 
-use crate::kalman::{Kalman, ProcessModel, Update};
+use crate::kalman::{Kalman, ProcessModel};
 use crate::{check, ControlError};
 use mocomp_perception::{RetinaObservation, MAX_BSCANS};
 use serde::{Deserialize, Serialize};
 
-const N: usize = 3 + MAX_BSCANS - 1;
+/// Motion states (the rest are the per-B-scan offsets).
+const CORE: usize = 8;
+const N: usize = CORE + MAX_BSCANS - 1;
+/// Kinematic / single-oscillator models in the bank.
+pub const KINEMATIC_MODELS: usize = 12;
+/// Harmonic-series (heartbeat) models in the bank.
+pub const SERIES_MODELS: usize = 5;
 
 /// Parameters of the estimator.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -36,13 +42,24 @@ const N: usize = 3 + MAX_BSCANS - 1;
 pub struct EstimatorParams {
     /// White-jerk power spectral densities of the model bank, um^2/s^5
     /// (smooth stage sinusoids .. heartbeats).
-    pub jerk_psd: [f64; MODELS],
+    pub jerk_psd: [f64; KINEMATIC_MODELS],
     /// Oscillation period of each model, s (0: purely kinematic). A model
     /// with period T has `da/dt = -(2 pi / T)^2 v + jerk`: a sinusoid at
     /// T is then predicted exactly, however far ahead.
-    pub period_s: [f64; MODELS],
-    /// Per-sample forgetting factor of the models' likelihood scores.
+    pub period_s: [f64; KINEMATIC_MODELS],
+    /// Fundamental periods of the harmonic-series models, s. Such a model
+    /// holds a slowly moving offset (position and velocity: breathing) plus
+    /// the first three harmonics of a quasi-periodic pulse (heartbeat).
+    pub series_period_s: [f64; SERIES_MODELS],
+    /// Random-walk PSD of each harmonic's two states, um^2/s (amplitude and
+    /// phase wander from beat to beat).
+    pub series_harmonic_psd: f64,
+    /// White-acceleration PSD of the series models' offset, um^2/s^3.
+    pub series_offset_psd: f64,
+    /// Per-scan forgetting factor of the models' prediction scores.
     pub score_forgetting: f64,
+    /// Horizon over which the models' predictions are scored, s.
+    pub score_horizon_s: f64,
     /// Measurement noise SD of one B-scan sample, um.
     pub meas_sd_um: f64,
     /// Random-walk PSD of the per-B-scan offsets, um^2/s.
@@ -61,10 +78,14 @@ impl Default for EstimatorParams {
     fn default() -> Self {
         Self {
             jerk_psd: [
-                1.0e4, 1.0e6, 1.0e8, 1e5, 1e5, 1e5, 1e5, 1e5, 1e5, 1e7, 1e7, 1e7,
+                1.0e4, 1.0e6, 1.0e8, 1e4, 1e4, 1e4, 1e4, 1e4, 1e4, 1e6, 1e6, 1e6,
             ],
             period_s: [0.0, 0.0, 0.0, 5.0, 3.0, 2.0, 1.4, 1.0, 0.7, 5.0, 2.0, 1.0],
-            score_forgetting: 0.98,
+            series_period_s: [0.75, 0.85, 0.95, 1.05, 1.2],
+            series_harmonic_psd: 30.0,
+            series_offset_psd: 2000.0,
+            score_forgetting: 0.95,
+            score_horizon_s: 0.15,
             meas_sd_um: 0.5,
             offset_psd: 0.01,
             offset_prior_um: 15.0,
@@ -86,12 +107,28 @@ impl EstimatorParams {
                 check("estimator.period_s", t, 0.05, 600.0)?;
             }
         }
+        for t in self.series_period_s {
+            check("estimator.series_period_s", t, 0.1, 60.0)?;
+        }
+        check(
+            "estimator.series_harmonic_psd",
+            self.series_harmonic_psd,
+            0.0,
+            1e9,
+        )?;
+        check(
+            "estimator.series_offset_psd",
+            self.series_offset_psd,
+            0.0,
+            1e9,
+        )?;
         check(
             "estimator.score_forgetting",
             self.score_forgetting,
             0.0,
             0.9999,
         )?;
+        check("estimator.score_horizon_s", self.score_horizon_s, 0.0, 5.0)?;
         check("estimator.meas_sd_um", self.meas_sd_um, 1e-3, 100.0)?;
         check("estimator.offset_psd", self.offset_psd, 0.0, 1e6)?;
         check("estimator.offset_prior_um", self.offset_prior_um, 1e-3, 1e4)?;
@@ -106,11 +143,63 @@ impl EstimatorParams {
     }
 }
 
+#[derive(Debug, Clone, Copy, PartialEq)]
+enum Kind {
+    /// `[r, v, a]`, `a' = -w^2 v + jerk` (w = 0: white-jerk kinematics).
+    Kinematic,
+    /// `[o, o', p1, q1, p2, q2, p3, q3]`: offset with velocity, plus three
+    /// harmonics of `w` rotating as `(p, q)` pairs; `r = o + p1 + p2 + p3`.
+    Series,
+}
+
+#[derive(Debug, Clone, Copy)]
 struct Model {
+    kind: Kind,
     /// Angular frequency (0: kinematic).
     w: f64,
+    /// Kinematic: jerk PSD. Series: harmonic-state PSD.
     q: f64,
+    /// Series: offset acceleration PSD.
+    qo: f64,
     qb: f64,
+}
+
+impl Model {
+    /// Readout of the retina's displacement.
+    fn pos(&self) -> [f64; N] {
+        let mut c = [0.0; N];
+        c[0] = 1.0;
+        if self.kind == Kind::Series {
+            c[2] = 1.0;
+            c[4] = 1.0;
+            c[6] = 1.0;
+        }
+        c
+    }
+    /// Readout of the retina's velocity.
+    fn vel(&self) -> [f64; N] {
+        let mut c = [0.0; N];
+        c[1] = 1.0;
+        if self.kind == Kind::Series {
+            // d p_k / dt = -k w q_k.
+            c[3] = -self.w;
+            c[5] = -2.0 * self.w;
+            c[7] = -3.0 * self.w;
+        }
+        c
+    }
+    /// Measurement vector of a B-scan-`b` sample.
+    fn h(&self, b: usize) -> [f64; N] {
+        let mut h = self.pos();
+        if b > 0 && CORE + b - 1 < N {
+            h[CORE + b - 1] = 1.0;
+        }
+        h
+    }
+}
+
+fn dot(a: &[f64; N], b: &[f64; N]) -> f64 {
+    a.iter().zip(b).map(|(x, y)| x * y).sum()
 }
 
 impl ProcessModel<N> for Model {
@@ -119,37 +208,65 @@ impl ProcessModel<N> for Model {
         for (i, row) in f.iter_mut().enumerate() {
             row[i] = 1.0;
         }
-        if self.w > 0.0 {
-            // exp(A dt) for r' = v, v' = a, a' = -w^2 v.
-            let (sn, cs) = (self.w * dt).sin_cos();
-            let w = self.w;
-            f[0][1] = sn / w;
-            f[0][2] = (1.0 - cs) / (w * w);
-            f[1][1] = cs;
-            f[1][2] = sn / w;
-            f[2][1] = -w * sn;
-            f[2][2] = cs;
-        } else {
-            f[0][1] = dt;
-            f[0][2] = 0.5 * dt * dt;
-            f[1][2] = dt;
+        match self.kind {
+            Kind::Kinematic if self.w > 0.0 => {
+                // exp(A dt) for r' = v, v' = a, a' = -w^2 v.
+                let (sn, cs) = (self.w * dt).sin_cos();
+                let w = self.w;
+                f[0][1] = sn / w;
+                f[0][2] = (1.0 - cs) / (w * w);
+                f[1][1] = cs;
+                f[1][2] = sn / w;
+                f[2][1] = -w * sn;
+                f[2][2] = cs;
+            }
+            Kind::Kinematic => {
+                f[0][1] = dt;
+                f[0][2] = 0.5 * dt * dt;
+                f[1][2] = dt;
+            }
+            Kind::Series => {
+                f[0][1] = dt;
+                for k in 1..=3 {
+                    let (sn, cs) = (k as f64 * self.w * dt).sin_cos();
+                    let (ip, iq) = (2 * k, 2 * k + 1);
+                    f[ip][ip] = cs;
+                    f[ip][iq] = -sn;
+                    f[iq][ip] = sn;
+                    f[iq][iq] = cs;
+                }
+            }
         }
         f
     }
     fn process_noise(&self, dt: f64) -> [[f64; N]; N] {
         let mut m = [[0.0; N]; N];
         let q = self.q;
-        let (d2, d3, d4, d5) = (dt * dt, dt.powi(3), dt.powi(4), dt.powi(5));
-        m[0][0] = q * d5 / 20.0;
-        m[0][1] = q * d4 / 8.0;
-        m[0][2] = q * d3 / 6.0;
-        m[1][1] = q * d3 / 3.0;
-        m[1][2] = q * d2 / 2.0;
-        m[2][2] = q * dt;
-        m[1][0] = m[0][1];
-        m[2][0] = m[0][2];
-        m[2][1] = m[1][2];
-        for (i, row) in m.iter_mut().enumerate().skip(3) {
+        match self.kind {
+            Kind::Kinematic => {
+                let (d2, d3, d4, d5) = (dt * dt, dt.powi(3), dt.powi(4), dt.powi(5));
+                m[0][0] = q * d5 / 20.0;
+                m[0][1] = q * d4 / 8.0;
+                m[0][2] = q * d3 / 6.0;
+                m[1][1] = q * d3 / 3.0;
+                m[1][2] = q * d2 / 2.0;
+                m[2][2] = q * dt;
+                m[1][0] = m[0][1];
+                m[2][0] = m[0][2];
+                m[2][1] = m[1][2];
+            }
+            Kind::Series => {
+                let qo = self.qo;
+                m[0][0] = qo * dt.powi(3) / 3.0;
+                m[0][1] = qo * dt * dt / 2.0;
+                m[1][0] = m[0][1];
+                m[1][1] = qo * dt;
+                for (i, row) in m.iter_mut().enumerate().take(CORE).skip(2) {
+                    row[i] = q * dt;
+                }
+            }
+        }
+        for (i, row) in m.iter_mut().enumerate().skip(CORE) {
             row[i] = self.qb * dt;
         }
         m
@@ -166,7 +283,7 @@ pub struct ScanUpdate {
 }
 
 /// Models in the bank (see `jerk_psd`).
-pub const MODELS: usize = 12;
+pub const MODELS: usize = KINEMATIC_MODELS + SERIES_MODELS;
 
 /// The retinal motion estimator (see the module docs): a bank of
 /// [`MODELS`] filters that differ only in their jerk PSD; the one with the
@@ -175,8 +292,10 @@ pub struct RetinaEstimator {
     p: EstimatorParams,
     models: [Model; MODELS],
     kf: Option<[Kalman<N>; MODELS]>,
-    /// Exponentially forgotten negative log-likelihood per model.
+    /// Exponentially forgotten squared prediction error per model.
     score: [f64; MODELS],
+    /// Each model's prediction for (time) made at the last scan.
+    pending_preds: Option<(f64, [f64; MODELS])>,
     best: usize,
     t_s: f64,
     rejected_scans: u32,
@@ -188,17 +307,32 @@ impl RetinaEstimator {
         p.validate()?;
         Ok(Self {
             p,
-            models: std::array::from_fn(|i| Model {
-                w: if p.period_s[i] > 0.0 {
-                    std::f64::consts::TAU / p.period_s[i]
+            models: std::array::from_fn(|i| {
+                if i < KINEMATIC_MODELS {
+                    Model {
+                        kind: Kind::Kinematic,
+                        w: if p.period_s[i] > 0.0 {
+                            std::f64::consts::TAU / p.period_s[i]
+                        } else {
+                            0.0
+                        },
+                        q: p.jerk_psd[i],
+                        qo: 0.0,
+                        qb: p.offset_psd,
+                    }
                 } else {
-                    0.0
-                },
-                q: p.jerk_psd[i],
-                qb: p.offset_psd,
+                    Model {
+                        kind: Kind::Series,
+                        w: std::f64::consts::TAU / p.series_period_s[i - KINEMATIC_MODELS],
+                        q: p.series_harmonic_psd,
+                        qo: p.series_offset_psd,
+                        qb: p.offset_psd,
+                    }
+                }
             }),
             kf: None,
             score: [0.0; MODELS],
+            pending_preds: None,
             best: 0,
             t_s: f64::NAN,
             rejected_scans: 0,
@@ -208,6 +342,7 @@ impl RetinaEstimator {
     /// Forgets everything.
     pub fn reset(&mut self) {
         self.kf = None;
+        self.pending_preds = None;
         self.score = [0.0; MODELS];
         self.best = 0;
         self.t_s = f64::NAN;
@@ -224,6 +359,12 @@ impl RetinaEstimator {
         self.t_s
     }
 
+    /// The models' current likelihood scores (lower is better): kinematic
+    /// models first, then the harmonic-series ones.
+    pub fn scores(&self) -> &[f64; MODELS] {
+        &self.score
+    }
+
     /// Index of the model in use (0 = smoothest).
     pub fn model_in_use(&self) -> usize {
         self.best
@@ -233,22 +374,41 @@ impl RetinaEstimator {
     /// offsets when there are any.
     fn init(&mut self, t: f64, b: usize, z: f64) {
         let old = self.kf.map(|k| k[self.best]);
-        let mut var = [self.p.offset_prior_um.powi(2); N];
-        let mut x = [0.0; N];
+        let mut bias_x = [0.0; N];
+        let mut bias_var = [self.p.offset_prior_um.powi(2); N];
         if let Some(o) = old {
-            for i in 3..N {
-                x[i] = o.x[i];
-                var[i] = o.p[i][i];
+            for i in CORE..N {
+                bias_x[i] = o.x[i];
+                bias_var[i] = o.p[i][i];
             }
         }
-        let bias = if b > 0 { x[2 + b] } else { 0.0 };
-        x[0] = z - bias;
-        var[0] = self.p.meas_sd_um.powi(2) + if b > 0 { var[2 + b] } else { 0.0 };
-        var[1] = 150.0f64.powi(2);
-        var[2] = 2000.0f64.powi(2);
-        let k = Kalman::new(x, var);
-        self.kf = Some([k; MODELS]);
+        let bias = if b > 0 { bias_x[CORE + b - 1] } else { 0.0 };
+        let bias_v = if b > 0 { bias_var[CORE + b - 1] } else { 0.0 };
+        let kfs: [Kalman<N>; MODELS] = std::array::from_fn(|i| {
+            let mut x = bias_x;
+            let mut var = bias_var;
+            for v in var.iter_mut().take(CORE) {
+                *v = 0.0;
+            }
+            x[0] = z - bias;
+            var[0] = self.p.meas_sd_um.powi(2) + bias_v;
+            match self.models[i].kind {
+                Kind::Kinematic => {
+                    var[1] = 150.0f64.powi(2);
+                    var[2] = 2000.0f64.powi(2);
+                }
+                Kind::Series => {
+                    var[1] = 50.0f64.powi(2);
+                    for v in var.iter_mut().take(CORE).skip(2) {
+                        *v = 40.0f64.powi(2);
+                    }
+                }
+            }
+            Kalman::new(x, var)
+        });
+        self.kf = Some(kfs);
         self.score = [0.0; MODELS];
+        self.pending_preds = None;
         self.t_s = t;
     }
 
@@ -259,6 +419,36 @@ impl RetinaEstimator {
         let lambda = self.p.score_forgetting;
         let gate = self.p.gate_sigmas;
         let mut pending_init = false;
+        // Score each model on the prediction it made at the previous scan
+        // for `score_horizon_s` ahead (the horizon that matters for control
+        // and coasting), against this scan's sample closest to that time.
+        if let (Some(kfs), Some((t_target, preds))) = (self.kf.as_ref(), self.pending_preds.take())
+        {
+            let best = obs
+                .samples()
+                .min_by(|a, b| (a.1 - t_target).abs().total_cmp(&(b.1 - t_target).abs()));
+            let in_use = self.best;
+            let plausible = |b: usize, t: f64, z: f64| {
+                let kf = &kfs[in_use];
+                let bias = if b > 0 { kf.x[CORE + b - 1] } else { 0.0 };
+                let v = dot(&self.models[in_use].vel(), &kf.x);
+                ((preds[in_use] + v * (t - t_target)) - (z - bias)).abs()
+                    <= 4.0 * self.p.gate_floor_um
+            };
+            if let Some((b, t, z, _)) =
+                best.filter(|s| (s.1 - t_target).abs() <= 0.06 && plausible(s.0, s.1, s.2))
+            {
+                for (i, kf) in kfs.iter().enumerate() {
+                    let bias = if b > 0 { kf.x[CORE + b - 1] } else { 0.0 };
+                    // Move the prediction to the sample's time with the
+                    // model's own velocity (a first-order correction).
+                    let v = dot(&self.models[i].vel(), &kf.x);
+                    let e = (preds[i] + v * (t - t_target)) - (z - bias);
+                    let e2 = if e.is_finite() { (e * e).min(1e6) } else { 1e6 };
+                    self.score[i] = lambda * self.score[i] + e2;
+                }
+            }
+        }
         for (b, t, z, _cols) in obs.samples() {
             let Some(kfs) = self.kf.as_mut() else {
                 self.init(t, b, z);
@@ -271,35 +461,43 @@ impl RetinaEstimator {
                 u.rejected += 1;
                 continue;
             }
-            let mut h = [0.0; N];
-            h[0] = 1.0;
-            if b > 0 {
-                h[2 + b] = 1.0;
-            }
-            let mut verdict = [false; MODELS];
+            // A sample is an outlier only if every model finds it
+            // implausible (beyond `gate_sigmas` SDs and `gate_floor_um`):
+            // a wrongly segmented scan then steers no model, while a fast
+            // true motion that one model did not expect is still followed.
+            let dt = t - self.t_s;
+            let mut ok = false;
             for (i, kf) in kfs.iter_mut().enumerate() {
-                kf.predict(&self.models[i], t - self.t_s);
-                let res = kf.update(&h, z, r, gate, self.p.gate_floor_um);
-                let (nu, sd, ok) = match res {
-                    Update::Accepted { innovation, sd } => (innovation, sd, true),
-                    Update::Rejected { innovation, sd } => (innovation, sd, false),
-                };
-                let nis = if ok { (nu / sd).powi(2) } else { gate * gate };
-                let nll = nis + 2.0 * sd.max(1e-6).ln();
-                self.score[i] = lambda * self.score[i] + if nll.is_finite() { nll } else { 1e3 };
-                verdict[i] = ok;
+                kf.predict(&self.models[i], dt);
+                let (nu, sd) = kf.innovation(&self.models[i].h(b), z, r);
+                if nu.is_finite() && (nu.abs() <= gate * sd || nu.abs() <= self.p.gate_floor_um) {
+                    ok = true;
+                }
+            }
+            for (i, kf) in kfs.iter_mut().enumerate() {
+                if ok {
+                    kf.update(&self.models[i].h(b), z, r, f64::INFINITY, f64::INFINITY);
+                }
                 if !kf.is_finite() {
                     pending_init = true;
                 }
             }
             self.t_s = t;
-            if verdict[self.best] {
+            if ok {
                 u.accepted += 1;
             } else {
                 u.rejected += 1;
             }
         }
-        // The model with the best recent likelihood predicts.
+        if let Some(kfs) = self.kf.as_ref() {
+            let h = self.p.score_horizon_s;
+            let preds: [f64; MODELS] = std::array::from_fn(|i| {
+                let x = kfs[i].propagated(&self.models[i], h);
+                dot(&self.models[i].pos(), &x)
+            });
+            self.pending_preds = Some((self.t_s + h, preds));
+        }
+        // The model with the best recent prediction record predicts.
         self.best = (0..MODELS)
             .min_by(|&a, &b| self.score[a].total_cmp(&self.score[b]))
             .unwrap_or(0);
@@ -317,12 +515,8 @@ impl RetinaEstimator {
                     self.init(t, b, z);
                     first = false;
                 } else if let Some(kfs) = self.kf.as_mut() {
-                    let mut h = [0.0; N];
-                    h[0] = 1.0;
-                    if b > 0 {
-                        h[2 + b] = 1.0;
-                    }
                     for (i, kf) in kfs.iter_mut().enumerate() {
+                        let h = self.models[i].h(b);
                         kf.predict(&self.models[i], t - self.t_s);
                         kf.update(&h, z, r, f64::INFINITY, f64::INFINITY);
                     }
@@ -338,9 +532,10 @@ impl RetinaEstimator {
     /// at time `t_s` (um, um/s), without changing the filter.
     pub fn predict(&self, t_s: f64) -> Option<(f64, f64)> {
         let kf = self.kf.as_ref()?[self.best];
+        let m = &self.models[self.best];
         let dt = (t_s - self.t_s).max(0.0);
-        let x = kf.propagated(&self.models[self.best], dt);
-        Some((x[0], x[1]))
+        let x = kf.propagated(m, dt);
+        Some((dot(&m.pos(), &x), dot(&m.vel(), &x)))
     }
 
     /// Like [`RetinaEstimator::predict`], but extrapolates only as far as
@@ -350,27 +545,28 @@ impl RetinaEstimator {
     pub fn predict_confident(&self, t_s: f64, sd_max_um: f64) -> Option<(f64, f64, bool)> {
         let kf = self.kf.as_ref()?[self.best];
         let m = &self.models[self.best];
+        let (cp, cv) = (m.pos(), m.vel());
         let dt = (t_s - self.t_s).max(0.0);
         let limit = sd_max_um * sd_max_um;
-        if kf.propagated_var(m, dt, 0) <= limit {
+        if kf.propagated_var_along(m, dt, &cp) <= limit {
             let x = kf.propagated(m, dt);
-            return Some((x[0], x[1], true));
+            return Some((dot(&cp, &x), dot(&cv, &x), true));
         }
         let mut ok = 0.0;
         let mut step = 0.01;
-        while step < dt && kf.propagated_var(m, step, 0) <= limit {
+        while step < dt && kf.propagated_var_along(m, step, &cp) <= limit {
             ok = step;
             step += 0.01;
         }
         let x = kf.propagated(m, ok);
-        Some((x[0], 0.0, false))
+        Some((dot(&cp, &x), 0.0, false))
     }
 
     /// Standard deviation of the displacement estimate now (um).
     pub fn position_sd_um(&self) -> Option<f64> {
-        self.kf
-            .as_ref()
-            .map(|k| k[self.best].p[0][0].max(0.0).sqrt())
+        let kf = self.kf.as_ref()?[self.best];
+        let m = &self.models[self.best];
+        Some(kf.propagated_var_along(m, 0.0, &m.pos()).max(0.0).sqrt())
     }
 }
 

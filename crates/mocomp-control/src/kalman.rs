@@ -64,22 +64,29 @@ impl<const N: usize> Kalman<N> {
         y
     }
 
-    /// Variance of state `i` after propagating by `dt_s` (the filter is
-    /// not changed).
-    pub fn propagated_var<M: ProcessModel<N>>(&self, m: &M, dt_s: f64, i: usize) -> f64 {
+    /// Variance of `c . x` after propagating by `dt_s` (the filter is not
+    /// changed): `c F P F^T c^T + c Q c^T`.
+    pub fn propagated_var_along<M: ProcessModel<N>>(&self, m: &M, dt_s: f64, c: &[f64; N]) -> f64 {
         let f = m.transition(dt_s);
         let q = m.process_noise(dt_s);
-        let fi = &f[i];
-        let mut v = q[i][i];
-        for a in 0..N {
-            if fi[a] == 0.0 {
-                continue;
+        // g = F^T c
+        let mut g = [0.0; N];
+        for i in 0..N {
+            if c[i] != 0.0 {
+                for j in 0..N {
+                    g[j] += c[i] * f[i][j];
+                }
             }
-            let mut s = 0.0;
-            for b in 0..N {
-                s += self.p[a][b] * fi[b];
+        }
+        let mut v = 0.0;
+        for i in 0..N {
+            let mut pg = 0.0;
+            let mut qc = 0.0;
+            for j in 0..N {
+                pg += self.p[i][j] * g[j];
+                qc += q[i][j] * c[j];
             }
-            v += fi[a] * s;
+            v += g[i] * pg + c[i] * qc;
         }
         v
     }

@@ -8,7 +8,9 @@ mod paper;
 mod predictive;
 mod supervisor;
 
-pub use estimator::{EstimatorParams, RetinaEstimator, ScanUpdate, MODELS};
+pub use estimator::{
+    EstimatorParams, RetinaEstimator, ScanUpdate, KINEMATIC_MODELS, MODELS, SERIES_MODELS,
+};
 pub use insertion::{InsertionController, InsertionParams, InsertionState};
 pub use kalman::{Kalman, ProcessModel, Update};
 pub use paper::{PaperController, PaperParams};

@@ -53,8 +53,14 @@ pub struct PredictiveParams {
     /// Dead-reckon the robot position without encoder readings for at most
     /// this long, s.
     pub dead_reckon_max_s: f64,
-    /// Rate of the outer loop on the OCT-measured distance, 1/s (0: off).
+    /// Rate of the outer loop on the OCT-measured tip distance above the
+    /// retina, 1/s (0: off; the encoders and the registered retina are more
+    /// precise than the image's tip and gap-filled ILM under it).
     pub image_correction_per_s: f64,
+    /// Rate of the outer loop on the OCT-measured relative depth once the
+    /// tip is inside the retina, 1/s: holds the virtual target layer while
+    /// the tissue relaxes around the needle.
+    pub relative_depth_correction_per_s: f64,
     /// Command period at the robot (between scans too), s.
     pub command_period_s: f64,
     /// Weight of the predicted acceleration in the velocity feedforward.
@@ -80,6 +86,7 @@ impl Default for PredictiveParams {
             coast_max_s: 0.6,
             dead_reckon_max_s: 0.2,
             image_correction_per_s: 0.0,
+            relative_depth_correction_per_s: 1.0,
             command_period_s: 0.01,
             ff_accel_weight: FFW,
             coast_sd_max_um: 15.0,
@@ -125,6 +132,25 @@ impl PredictiveParams {
             self.image_correction_per_s,
             0.0,
             10.0,
+        )?;
+        check(
+            "controller.relative_depth_correction_per_s",
+            self.relative_depth_correction_per_s,
+            0.0,
+            10.0,
+        )?;
+        check(
+            "controller.command_period_s",
+            self.command_period_s,
+            0.001,
+            0.5,
+        )?;
+        check("controller.ff_accel_weight", self.ff_accel_weight, 0.0, 2.0)?;
+        check(
+            "controller.coast_sd_max_um",
+            self.coast_sd_max_um,
+            0.01,
+            1e4,
         )
     }
 }
@@ -246,9 +272,12 @@ impl PredictiveController {
     /// The slow outer loop: shifts the anchor so that the OCT-measured
     /// distance (or relative depth) returns to its reference.
     fn outer_loop(&mut self, m: &ScanMeasurement, dt_s: f64) {
-        let rate = self.p.image_correction_per_s;
         let (Some(k), Some(r)) = (self.anchor_um.as_mut(), self.outer_ref) else {
             return;
+        };
+        let rate = match r {
+            OuterRef::Distance(_) => self.p.image_correction_per_s,
+            OuterRef::RelativeDepth(_) => self.p.relative_depth_correction_per_s,
         };
         if rate <= 0.0 || dt_s.is_nan() || dt_s <= 0.0 {
             return;

@@ -102,7 +102,7 @@ impl Default for SupervisorParams {
     fn default() -> Self {
         Self {
             stale_s: 0.3,
-            stale_ramp_s: 0.3,
+            stale_ramp_s: 0.7,
             retract_after_s: 1.0,
             retract_um: 300.0,
             retract_mm_per_s: 0.3,
@@ -124,6 +124,7 @@ impl SupervisorParams {
     /// Checks ranges; names the offending field.
     pub fn validate(&self) -> Result<(), ControlError> {
         check("supervisor.stale_s", self.stale_s, 0.0, 60.0)?;
+        check("supervisor.stale_ramp_s", self.stale_ramp_s, 0.0, 60.0)?;
         check(
             "supervisor.retract_after_s",
             self.retract_after_s,
@@ -458,7 +459,11 @@ mod tests {
 
     #[test]
     fn stale_data_ramps_to_zero_then_retracts() {
-        let mut s = Supervisor::new(SupervisorParams::default(), 0.0).unwrap();
+        let p = SupervisorParams {
+            stale_ramp_s: 0.3,
+            ..Default::default()
+        };
+        let mut s = Supervisor::new(p, 0.0).unwrap();
         s.on_scan(0.0, &scan(0.0, 3000, None), robot(0.0, 0.0));
         let (v, f) = s.filter(0.2, DOWN, robot(0.2, 0.0));
         assert_eq!((v, f), (DOWN, 0));

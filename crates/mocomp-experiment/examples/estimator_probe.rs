@@ -15,8 +15,12 @@ fn main() {
     let q: Option<f64> = std::env::args().nth(2).and_then(|s| s.parse().ok());
     let cfg = mocomp_experiment::presets::preset(&name).expect("preset");
     let g = cfg.twin.geometry;
-    let motion = Motion::new(&cfg.motion, 1, 40.0).unwrap();
-    let mut twin = Twin::new(&cfg.twin, motion, 1, false).unwrap();
+    let seed: u64 = std::env::var("SEED")
+        .ok()
+        .and_then(|s| s.parse().ok())
+        .unwrap_or(1);
+    let motion = Motion::new(&cfg.motion, seed, 40.0).unwrap();
+    let mut twin = Twin::new(&cfg.twin, motion, seed, false).unwrap();
     twin.place_tip_above_ilm(300.0);
     let mut scan = B5Scan::allocate(&g, true);
     let mut labels: Vec<LabelMap> = (0..g.n_bscans)
@@ -27,7 +31,13 @@ fn main() {
     let mut an = SurfaceAnalyzer::new(&g, 1);
     let mut p = EstimatorParams::default();
     if let Some(q) = q {
-        p.jerk_psd = [q; mocomp_control::MODELS];
+        p.jerk_psd = [q; mocomp_control::KINEMATIC_MODELS];
+    }
+    if let Some(h) = std::env::args().nth(3).and_then(|s| s.parse().ok()) {
+        p.series_harmonic_psd = h;
+    }
+    if let Some(o) = std::env::args().nth(4).and_then(|s| s.parse().ok()) {
+        p.series_offset_psd = o;
     }
     let mut est = RetinaEstimator::new(p).unwrap();
     let (mut v2, mut vworst) = (0.0, 0.0f64);
@@ -48,6 +58,13 @@ fn main() {
             let truth = twin.truth().ilm_under_tip_um;
             let zb = *z0.get_or_insert(truth - est.predict(t).unwrap().0);
             let e = est.predict(t).unwrap().0 + zb - truth;
+            if std::env::var("TRACE").is_ok() && scan.seq.is_multiple_of(10) {
+                println!(
+                    "{t:.2} truth {truth:.1} est {:.1} model {}",
+                    est.predict(t).unwrap().0 + zb,
+                    est.model_in_use()
+                );
+            }
             if t > 5.0 {
                 let vt = twin.motion().v_um_per_s(t + 0.05);
                 let ve = est.predict(t + 0.05).unwrap().1 - vt;
@@ -60,6 +77,10 @@ fn main() {
             }
         }
     }
+    println!(
+        "scores: {:?}",
+        est.scores().map(|x| (x * 10.0).round() / 10.0)
+    );
     println!(
         "velocity at +0.05 s: RMS error {:.1} um/s, worst {:.1} um/s",
         (v2 / n).sqrt(),

@@ -162,8 +162,8 @@ impl SurfaceAnalyzer {
         let (mut ilm_t, mut rpe_t, mut rel) = (None, None, None);
         if let Some(t) = tip {
             let c = g.col_of(t.x_um);
-            ilm_t = self.under(s, &s.ilm, c);
-            rpe_t = self.under(s, &s.rpe, c);
+            ilm_t = self.under(s, &s.ilm, c, Some(&t));
+            rpe_t = self.under(s, &s.rpe, c, Some(&t));
             if let (Some(i), Some(r)) = (ilm_t, rpe_t) {
                 if r - i > 1.0 {
                     rel = Some((t.z_um - i) / (r - i));
@@ -189,14 +189,41 @@ impl SurfaceAnalyzer {
     /// Gap-filled depth of a surface at fractional column `c`: per B-scan,
     /// linear interpolation between the nearest valid A-scans on each side
     /// (nearest value at the ends); the median over B-scans.
-    fn under(&mut self, s: &Surfaces, rows: &[i16], c: f64) -> Option<f64> {
+    ///
+    /// Points on the needle itself (within the RANSAC residual of the fitted
+    /// needle line, up the shaft from the tip) are not retina: a segmenter
+    /// may take the needle's bright surface for the first rise of the ILM
+    /// where the needle detection fades at the thin tip.
+    fn under(
+        &mut self,
+        s: &Surfaces,
+        rows: &[i16],
+        c: f64,
+        needle: Option<&TipEstimate>,
+    ) -> Option<f64> {
         let n = s.a_scans;
+        let g = self.g;
         let ci = (c.round().max(0.0) as usize).min(n - 1);
+        let on_needle = |k: usize, r: i16| -> bool {
+            let Some(t) = needle else { return false };
+            let (x, z) = (g.x_um(k as f64), g.z_um(r as f64));
+            if z > t.z_um + RANSAC_RESIDUAL_PX * g.um_per_row {
+                return false;
+            }
+            // The shaft runs up and back from the tip: x - x_tip = slope (z - z_tip).
+            let slope = t.slope_dx_dz;
+            if !slope.is_finite() {
+                return false;
+            }
+            let off_um = ((x - t.x_um) - slope * (z - t.z_um)).abs() / (1.0 + slope * slope).sqrt();
+            off_um <= RANSAC_RESIDUAL_PX * g.um_per_row
+        };
         self.zs.clear();
         for b in 0..s.n_bscans {
             let line = &rows[b * n..(b + 1) * n];
-            let left = (0..=ci).rev().find(|&k| line[k] >= 0);
-            let right = (ci..n).find(|&k| line[k] >= 0);
+            let ok = |k: usize| line[k] >= 0 && !on_needle(k, line[k]);
+            let left = (0..=ci).rev().find(|&k| ok(k));
+            let right = (ci..n).find(|&k| ok(k));
             let v = match (left, right) {
                 (Some(l), Some(r)) if l == r => line[l] as f64,
                 (Some(l), Some(r)) => {
