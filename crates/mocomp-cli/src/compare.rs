@@ -2,14 +2,13 @@
 //! controllers; a table of mean ± sd per metric, `compare.json` and an
 //! overlay plot of the first seed.
 
+use crate::batch::mean_sd;
 use crate::{set_controller, CtrlArg};
 use anyhow::{Context, Result};
 use mocomp_experiment::{ExperimentConfig, Metrics, Phase, RunResult};
 use mocomp_plot::{render_png, Panel, Series, BLUE, GREY, ORANGE, RED};
 use serde_json::{json, Map, Value};
 use std::path::Path;
-use std::sync::Mutex;
-use std::time::Instant;
 
 /// The metrics compared, with how to read them.
 /// Reads one figure of merit from a run's metrics.
@@ -39,20 +38,6 @@ const FIELDS: [(&str, Field); 13] = [
     }),
 ];
 
-fn mean_sd(v: &[f64]) -> (f64, f64) {
-    if v.is_empty() {
-        return (f64::NAN, f64::NAN);
-    }
-    let n = v.len() as f64;
-    let m = v.iter().sum::<f64>() / n;
-    let var = if v.len() > 1 {
-        v.iter().map(|x| (x - m) * (x - m)).sum::<f64>() / (n - 1.0)
-    } else {
-        0.0
-    };
-    (m, var.sqrt())
-}
-
 /// Runs the command.
 pub fn run(
     base: &ExperimentConfig,
@@ -75,51 +60,14 @@ pub fn run(
     std::fs::create_dir_all(out)
         .with_context(|| format!("cannot create output folder {}", out.display()))?;
     let n = cfgs.len();
-    let pb = crate::progress_bar(quiet, &format!("{n} runs"));
-    pb.set_length(n as u64);
-    let done = std::sync::atomic::AtomicUsize::new(0);
-    let metrics: Mutex<Vec<Option<Result<Metrics, String>>>> = Mutex::new(vec![None; n]);
-    // The first seed's full results, per controller, for the overlay plot.
-    let firsts: Mutex<Vec<Option<RunResult>>> = Mutex::new(vec![None; controllers.len()]);
-    let t0 = Instant::now();
-    // Independent seeded runs: the thread split cannot change any result.
-    mocomp_core::parallel_for_each(cfgs.iter().enumerate().collect(), 2, |(i, c)| {
-        let r = mocomp_experiment::run(c, &mut |_| {});
-        let k = i / seeds as usize;
-        if let Ok(mut g) = metrics.lock() {
-            g[i] = Some(
-                r.as_ref()
-                    .map(|r| r.metrics.clone())
-                    .map_err(|e| e.to_string()),
-            );
-        }
-        if i % seeds as usize == 0 {
-            if let (Ok(res), Ok(mut f)) = (r, firsts.lock()) {
-                f[k] = Some(res);
-            }
-        }
-        let d = done.fetch_add(1, std::sync::atomic::Ordering::Relaxed) + 1;
-        pb.set_position(d as u64);
-    });
-    pb.finish_and_clear();
-    let wall = t0.elapsed().as_secs_f64();
-    let metrics = metrics
-        .into_inner()
-        .map_err(|_| anyhow::anyhow!("a run panicked"))?;
+    let per_ctrl = seeds as usize;
+    let (metrics, full, wall) = crate::batch::run_all(&cfgs, |i| i % per_ctrl == 0, quiet)?;
     let mut per: Vec<Vec<Metrics>> = vec![Vec::new(); controllers.len()];
-    for (i, r) in metrics.into_iter().enumerate() {
-        let c = &cfgs[i];
-        let m = r
-            .ok_or_else(|| anyhow::anyhow!("run seed {} produced nothing", c.seed))?
-            .map_err(|e| {
-                anyhow::anyhow!(
-                    "run {} seed {} failed: {e}",
-                    c.controller.kind_name(),
-                    c.seed
-                )
-            })?;
-        per[i / seeds as usize].push(m);
+    for (i, m) in metrics.into_iter().enumerate() {
+        per[i / per_ctrl].push(m);
     }
+    // The first seed's full results, per controller, for the overlay plot.
+    let firsts: Vec<Option<RunResult>> = full.into_iter().step_by(per_ctrl).collect();
     let names: Vec<&str> = cfgs
         .iter()
         .step_by(seeds as usize)
@@ -209,9 +157,6 @@ pub fn run(
     });
     let text = serde_json::to_string_pretty(&doc)? + "\n";
     std::fs::write(out.join("compare.json"), text).with_context(|| "cannot write compare.json")?;
-    let firsts = firsts
-        .into_inner()
-        .map_err(|_| anyhow::anyhow!("a run panicked"))?;
     let png = overlay(base, first_seed, &names, &firsts)?;
     std::fs::write(out.join("compare.png"), png).with_context(|| "cannot write compare.png")?;
     print!("{table}");

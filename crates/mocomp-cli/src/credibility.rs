@@ -8,8 +8,6 @@ use anyhow::{Context, Result};
 use mocomp_experiment::{presets, ControllerConfig, ExperimentConfig, Metrics, SegmenterConfig};
 use std::fmt::Write as _;
 use std::path::Path;
-use std::sync::Mutex;
-use std::time::Instant;
 
 /// The experiments of the table, in order.
 const EXPERIMENTS: [&str; 5] = [
@@ -20,23 +18,8 @@ const EXPERIMENTS: [&str; 5] = [
     "paper-injection",
 ];
 
-/// Mean and sample standard deviation.
-fn mean_sd(v: &[f64]) -> (f64, f64) {
-    let n = v.len() as f64;
-    if v.is_empty() {
-        return (f64::NAN, f64::NAN);
-    }
-    let m = v.iter().sum::<f64>() / n;
-    let var = if v.len() > 1 {
-        v.iter().map(|x| (x - m) * (x - m)).sum::<f64>() / (n - 1.0)
-    } else {
-        0.0
-    };
-    (m, var.sqrt())
-}
-
 fn ms(v: &[f64], digits: usize) -> String {
-    let (m, s) = mean_sd(v);
+    let (m, s) = crate::batch::mean_sd(v);
     format!("{m:.digits$} ± {s:.digits$}")
 }
 
@@ -68,34 +51,9 @@ fn configs(seeds: u64, seg: &SegmenterConfig) -> Result<Vec<ExperimentConfig>> {
 pub fn run(seeds: u64, seg: SegmenterConfig, out: &Path) -> Result<()> {
     let cfgs = configs(seeds, &seg)?;
     let n = cfgs.len();
-    let results: Mutex<Vec<Option<Result<Metrics, String>>>> = Mutex::new(vec![None; n]);
-    let done = std::sync::atomic::AtomicUsize::new(0);
-    let pb = crate::progress_bar(false, &format!("{n} runs"));
-    pb.set_length(n as u64);
-    let t0 = Instant::now();
-    // Runs are independent and seeded: the split over threads cannot change
-    // any result.
-    mocomp_core::parallel_for_each(cfgs.iter().enumerate().collect(), 2, |(i, c)| {
-        let r = mocomp_experiment::run(c, &mut |_| {})
-            .map(|r| r.metrics)
-            .map_err(|e| e.to_string());
-        if let Ok(mut g) = results.lock() {
-            g[i] = Some(r);
-        }
-        let k = done.fetch_add(1, std::sync::atomic::Ordering::Relaxed) + 1;
-        pb.set_position(k as u64);
-    });
-    pb.finish_and_clear();
-    let wall = t0.elapsed().as_secs_f64();
-    let results = results
-        .into_inner()
-        .map_err(|_| anyhow::anyhow!("a run panicked"))?;
+    let (metrics, _, wall) = crate::batch::run_all(&cfgs, |_| false, false)?;
     let mut by_exp: Vec<Vec<Metrics>> = vec![Vec::new(); EXPERIMENTS.len()];
-    for (i, r) in results.into_iter().enumerate() {
-        let c = &cfgs[i];
-        let m = r
-            .ok_or_else(|| anyhow::anyhow!("run {} seed {} produced nothing", c.name, c.seed))?
-            .map_err(|e| anyhow::anyhow!("run {} seed {} failed: {e}", c.name, c.seed))?;
+    for (c, m) in cfgs.iter().zip(metrics) {
         let k = EXPERIMENTS.iter().position(|e| *e == c.name).unwrap_or(0);
         by_exp[k].push(m);
     }

@@ -1,6 +1,7 @@
 //! `mocomp`: the command-line front end (a thin adapter: parsing arguments,
 //! reading and writing files, progress bars).
 
+mod batch;
 mod compare;
 mod credibility;
 mod figures;
