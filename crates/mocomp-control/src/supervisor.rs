@@ -94,6 +94,8 @@ pub struct SupervisorParams {
     pub min_retina_speed_um_per_s: f64,
     pub jump_margin_um: f64,
     pub horizon_s: f64,
+    /// Worst-case motion window for driving the tip back up, s.
+    pub drive_up_window_s: f64,
     pub speed_max_mm_per_s: f64,
     pub accel_max_mm_per_s2: f64,
 }
@@ -114,6 +116,7 @@ impl Default for SupervisorParams {
             min_retina_speed_um_per_s: 50.0,
             jump_margin_um: 30.0,
             horizon_s: 0.1,
+            drive_up_window_s: 0.15,
             speed_max_mm_per_s: 1.0,
             accel_max_mm_per_s2: 6.0,
         }
@@ -170,6 +173,12 @@ impl SupervisorParams {
         )?;
         check("supervisor.jump_margin_um", self.jump_margin_um, 0.0, 1e4)?;
         check("supervisor.horizon_s", self.horizon_s, 1e-3, 10.0)?;
+        check(
+            "supervisor.drive_up_window_s",
+            self.drive_up_window_s,
+            0.0,
+            10.0,
+        )?;
         check(
             "supervisor.speed_max_mm_per_s",
             self.speed_max_mm_per_s,
@@ -355,17 +364,37 @@ impl Supervisor {
         // No-go depth.
         if let (Some(f), Some(z)) = (self.fix, self.robot_z_um) {
             let since = (now_s - f.t_s).max(0.0);
-            let depth_now =
-                f.depth_um + (z - f.robot_z_um) + self.p.retina_speed_bound_um_per_s * since;
+            // Worst-case retinal speed towards the tip: 1.5 x the recent
+            // peak seen between good scans (at least the configured
+            // minimum), never more than the configured bound; the bound
+            // itself until scans have shown the motion.
+            let bound = self
+                .observed_speed
+                .map_or(self.p.retina_speed_bound_um_per_s, |o| {
+                    (1.5 * o).max(self.p.min_retina_speed_um_per_s)
+                })
+                .min(self.p.retina_speed_bound_um_per_s);
+            let depth_measured = f.depth_um + (z - f.robot_z_um);
+            let depth_worst = depth_measured + bound * since;
             let limit = self.p.no_go_depth * f.thickness_um;
             let h = self.p.horizon_s;
-            // depth_now already assumes the worst retinal motion since the
+            // depth_worst already assumes the worst retinal motion since the
             // fix; over the horizon the tip may then move at most this fast.
-            let vmax_down_um = (limit - depth_now) / h;
+            let vmax_down_um = (limit - depth_worst) / h;
             let vz_um = v.vz_mm_per_s * UM_PER_MM;
-            if vz_um > vmax_down_um && depth_now > -50.0 {
+            if vz_um > vmax_down_um && depth_worst > -50.0 {
                 fired |= Reason::NoGoDepth.bit();
-                let cap = vmax_down_um.max(-self.p.retract_mm_per_s * UM_PER_MM);
+                // Drive back up when the tip is, or within one scan period
+                // of worst-case retinal motion may be, beyond the limit; when
+                // only the worst case over older data says so (a blackout),
+                // just stop going deeper rather than pull out blindly.
+                let recent = depth_measured + bound * since.min(self.p.drive_up_window_s);
+                let floor = if recent > limit {
+                    -self.p.retract_mm_per_s * UM_PER_MM
+                } else {
+                    0.0
+                };
+                let cap = vmax_down_um.max(floor);
                 v.vz_mm_per_s = cap / UM_PER_MM;
                 v.vx_mm_per_s = 0.0;
             }
