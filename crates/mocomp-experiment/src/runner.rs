@@ -413,43 +413,50 @@ impl Faults {
     }
 }
 
-/// Sends a requested command through the supervisor (if any) and the
-/// lost-command fault; returns what was sent.
-#[allow(clippy::too_many_arguments)]
-fn send(
-    t: f64,
+/// The path of a command from the controller to the robot: the supervisor
+/// (if any), then the lost-command fault.
+struct CommandPath {
     trial: usize,
-    requested: TipVelocity,
-    robot: Option<TipPosition>,
-    supervisor: &mut Option<Supervisor>,
-    prev_fired: &mut u8,
-    interventions: &mut Vec<Intervention>,
-    faults: &mut Faults,
-    twin: &mut Twin,
-    controller: &mut dyn Controller,
-) -> Result<TipVelocity, ExperimentError> {
-    let v = match supervisor.as_mut() {
-        Some(s) => {
-            let (v, fired) = s.filter(t, requested, robot);
-            for r in Supervisor::reasons(fired & !*prev_fired) {
-                interventions.push(Intervention {
-                    trial,
-                    t_s: t,
-                    reason: r.name(),
-                });
+    supervisor: Option<Supervisor>,
+    /// Rules active at the previous command (to log new episodes).
+    prev_fired: u8,
+    faults: Faults,
+}
+
+impl CommandPath {
+    /// Sends `requested`; returns what the robot was told.
+    fn send(
+        &mut self,
+        t: f64,
+        requested: TipVelocity,
+        robot: Option<TipPosition>,
+        log: &mut Vec<Intervention>,
+        twin: &mut Twin,
+        controller: &mut dyn Controller,
+    ) -> Result<TipVelocity, ExperimentError> {
+        let v = match self.supervisor.as_mut() {
+            Some(s) => {
+                let (v, fired) = s.filter(t, requested, robot);
+                for r in Supervisor::reasons(fired & !self.prev_fired) {
+                    log.push(Intervention {
+                        trial: self.trial,
+                        t_s: t,
+                        reason: r.name(),
+                    });
+                }
+                self.prev_fired = fired;
+                v
             }
-            *prev_fired = fired;
-            v
+            None if requested.is_finite() => requested,
+            None => TipVelocity::ZERO,
+        };
+        if !self.faults.lose_command() {
+            twin.command(t, v)
+                .map_err(|e| ExperimentError::Runtime(e.to_string()))?;
         }
-        None if requested.is_finite() => requested,
-        None => TipVelocity::ZERO,
-    };
-    if !faults.lose_command() {
-        twin.command(t, v)
-            .map_err(|e| ExperimentError::Runtime(e.to_string()))?;
+        controller.sent(v);
+        Ok(v)
     }
-    controller.sent(v);
-    Ok(v)
 }
 
 /// One trial: a fresh eye, needle and robot.
@@ -524,7 +531,7 @@ fn run_trial(
     };
     let is_paper = matches!(cfg.controller, ControllerConfig::Paper { .. });
     let supervised = cfg.supervisor.enabled && (!is_paper || cfg.supervisor.supervise_paper);
-    let mut supervisor = if supervised {
+    let supervisor = if supervised {
         Some(
             Supervisor::new(cfg.supervisor.rules, 0.0)
                 .map_err(|e| ExperimentError::Config(e.to_string()))?,
@@ -538,8 +545,12 @@ fn run_trial(
         ControllerConfig::Predictive(p) => (Some(p.command_period_s), p.insertion_feedforward),
         ControllerConfig::Paper { .. } => (supervised.then_some(0.01), false),
     };
-    let mut faults = Faults::new(&cfg.faults, seed);
-    let mut prev_fired = 0u8;
+    let mut path = CommandPath {
+        trial,
+        supervisor,
+        prev_fired: 0,
+        faults: Faults::new(&cfg.faults, seed),
+    };
     let mut phase = if insertion.is_some() {
         Phase::Insert
     } else if warmup_s > 0.0 {
@@ -597,15 +608,16 @@ fn run_trial(
         if twin
             .poll_scan(t, &mut scan)
             .map_err(|e| ExperimentError::Runtime(e.to_string()))?
-            && !faults.drop_scan(scan.t_start_s)
+            && !path.faults.drop_scan(scan.t_start_s)
         {
             segmenter
                 .segment(&scan, &mut labels)
                 .map_err(|e| ExperimentError::Runtime(e.to_string()))?;
-            faults.wrong_scan(&mut labels);
+            path.faults.wrong_scan(&mut labels);
             surfaces.extract(&labels);
             let m = analyzer.analyze_timed(&surfaces, scan.seq, scan.t_mid_s(), &scan.t_bscan_s);
-            let done = pipeline_free_s.max(t) + twin.draw_processing_s() + faults.latency_spike_s();
+            let done =
+                pipeline_free_s.max(t) + twin.draw_processing_s() + path.faults.latency_spike_s();
             pipeline_free_s = done;
             pending.push_back((done, m, scan.t_start_s, scan.t_end_s));
         }
@@ -618,7 +630,7 @@ fn run_trial(
             phase = Phase::Hold;
             t_engage = t;
             ref_distance = twin.truth().distance_um();
-            let robot = faults.robot(t, twin.measured(t));
+            let robot = path.faults.robot(t, twin.measured(t));
             if let Some(m) = last_scan {
                 controller.anchor(t, &m, robot);
             }
@@ -628,7 +640,7 @@ fn run_trial(
             let Some((done, m, t0, t1)) = pending.pop_front() else {
                 break;
             };
-            let robot = faults.robot(t, twin.measured(t));
+            let robot = path.faults.robot(t, twin.measured(t));
             requested = match phase {
                 Phase::Warmup => {
                     controller.observe(t, &m, robot);
@@ -665,19 +677,15 @@ fn run_trial(
                 }
                 Phase::Done => TipVelocity::ZERO,
             };
-            if let Some(s) = supervisor.as_mut() {
+            if let Some(s) = path.supervisor.as_mut() {
                 s.on_scan(t, &m, robot);
             }
             last_scan = Some(m);
-            command = send(
+            command = path.send(
                 t,
-                trial,
                 requested,
                 robot,
-                &mut supervisor,
-                &mut prev_fired,
                 &mut out.interventions,
-                &mut faults,
                 &mut twin,
                 controller.as_mut(),
             )?;
@@ -698,7 +706,7 @@ fn run_trial(
                 while next_tick_s <= t + 1e-9 {
                     next_tick_s += tp;
                 }
-                let robot = faults.robot(t, twin.measured(t));
+                let robot = path.faults.robot(t, twin.measured(t));
                 requested = match phase {
                     Phase::Hold | Phase::Inject => {
                         controller.on_tick(t, robot).unwrap_or(requested)
@@ -709,15 +717,11 @@ fn run_trial(
                     Phase::Warmup | Phase::Done => TipVelocity::ZERO,
                 };
                 if phase != Phase::Done {
-                    command = send(
+                    command = path.send(
                         t,
-                        trial,
                         requested,
                         robot,
-                        &mut supervisor,
-                        &mut prev_fired,
                         &mut out.interventions,
-                        &mut faults,
                         &mut twin,
                         controller.as_mut(),
                     )?;
@@ -731,7 +735,7 @@ fn run_trial(
             command = TipVelocity::ZERO;
         }
         // A supervisor retraction stops the pump: the injection is aborted.
-        if phase == Phase::Inject && prev_fired & Reason::Retract.bit_mask() != 0 {
+        if phase == Phase::Inject && path.prev_fired & Reason::Retract.bit_mask() != 0 {
             outcome.aborted = true;
             phase = Phase::Done;
         }
@@ -784,7 +788,7 @@ fn run_trial(
             break;
         }
     }
-    if let Some(s) = supervisor {
+    if let Some(s) = path.supervisor {
         let m = out.supervisor_counts.get_or_insert_with(BTreeMap::new);
         for (r, n) in s.counts() {
             *m.entry(r.name().to_string()).or_insert(0) += n;
