@@ -8,7 +8,7 @@ mod figures;
 mod segment;
 
 use anyhow::{Context, Result};
-use clap::{Parser, Subcommand, ValueEnum};
+use clap::{Args, Parser, Subcommand, ValueEnum};
 use mocomp_experiment::{
     output, presets, ControllerConfig, ExperimentConfig, ExperimentError, SegmenterConfig,
 };
@@ -39,29 +39,51 @@ pub(crate) enum CtrlArg {
     Predictive,
 }
 
+/// The experiment and the settings `run` and `compare` may override.
+#[derive(Args)]
+struct Overrides {
+    /// A preset name (see `mocomp presets`) or a TOML config file.
+    experiment: String,
+    /// Master seed, or first seed of a comparison (overrides the config).
+    #[arg(long)]
+    seed: Option<u64>,
+    /// Segmenter (overrides the config).
+    #[arg(long, value_enum)]
+    segmenter: Option<SegArg>,
+    /// Wrong-scan rate of the oracle segmenter.
+    #[arg(long)]
+    error_rate: Option<f64>,
+    /// Simulated duration of a hold-distance run (s).
+    #[arg(long)]
+    duration: Option<f64>,
+}
+
+impl Overrides {
+    /// Loads the experiment and applies the overrides (not yet validated).
+    fn load(&self) -> Result<ExperimentConfig> {
+        let mut cfg = load_experiment(&self.experiment)?;
+        if let Some(s) = self.seed {
+            cfg.seed = s;
+        }
+        if let Some(d) = self.duration {
+            cfg.duration_s = d;
+        }
+        apply_segmenter(&mut cfg, self.segmenter, self.error_rate)?;
+        Ok(cfg)
+    }
+}
+
 #[derive(Subcommand)]
 enum Cmd {
     /// List the built-in experiments.
     Presets,
     /// Run a closed-loop experiment on the digital twin.
     Run {
-        /// A preset name (see `mocomp presets`) or a TOML config file.
-        experiment: String,
-        /// Master seed (overrides the config).
-        #[arg(long)]
-        seed: Option<u64>,
+        #[command(flatten)]
+        exp: Overrides,
         /// Controller (overrides the config).
         #[arg(long, value_enum)]
         controller: Option<CtrlArg>,
-        /// Segmenter (overrides the config).
-        #[arg(long, value_enum)]
-        segmenter: Option<SegArg>,
-        /// Wrong-scan rate of the oracle segmenter.
-        #[arg(long)]
-        error_rate: Option<f64>,
-        /// Simulated duration of a hold-distance run (s).
-        #[arg(long)]
-        duration: Option<f64>,
         /// Output folder.
         #[arg(long, default_value = "out/run")]
         out: PathBuf,
@@ -91,14 +113,11 @@ enum Cmd {
     /// Run several controllers on the same experiment, seeds and segmenter,
     /// and compare their metrics.
     Compare {
-        /// A preset name or a TOML config file.
-        experiment: String,
+        #[command(flatten)]
+        exp: Overrides,
         /// Number of seeds (from the config's seed, or --seed, upwards).
         #[arg(long, default_value_t = 5)]
         seeds: u64,
-        /// First seed.
-        #[arg(long)]
-        seed: Option<u64>,
         /// Controllers, comma-separated.
         #[arg(
             long,
@@ -107,15 +126,6 @@ enum Cmd {
             default_value = "paper,predictive"
         )]
         controllers: Vec<CtrlArg>,
-        /// Segmenter (overrides the config).
-        #[arg(long, value_enum)]
-        segmenter: Option<SegArg>,
-        /// Wrong-scan rate of the oracle segmenter.
-        #[arg(long)]
-        error_rate: Option<f64>,
-        /// Simulated duration of a hold-distance run (s).
-        #[arg(long)]
-        duration: Option<f64>,
         /// Number of injections (injection experiments).
         #[arg(long)]
         trials: Option<usize>,
@@ -180,27 +190,16 @@ fn dispatch(cli: Cli) -> Result<()> {
             Ok(())
         }
         Cmd::Run {
-            experiment,
-            seed,
+            exp,
             controller,
-            segmenter,
-            error_rate,
-            duration,
             out,
             print_config,
             quiet,
         } => {
-            let mut cfg = load_experiment(&experiment)?;
-            if let Some(s) = seed {
-                cfg.seed = s;
-            }
-            if let Some(d) = duration {
-                cfg.duration_s = d;
-            }
+            let mut cfg = exp.load()?;
             if let Some(c) = controller {
                 set_controller(&mut cfg, c);
             }
-            apply_segmenter(&mut cfg, segmenter, error_rate)?;
             cfg.validate().map_err(user)?;
             if print_config {
                 print!("{}", cfg.to_toml());
@@ -209,13 +208,9 @@ fn dispatch(cli: Cli) -> Result<()> {
             run_and_write(&cfg, &out, quiet)
         }
         Cmd::Compare {
-            experiment,
+            exp,
             seeds,
-            seed,
             controllers,
-            segmenter,
-            error_rate,
-            duration,
             trials,
             out,
             quiet,
@@ -225,20 +220,13 @@ fn dispatch(cli: Cli) -> Result<()> {
                     "--seeds must be at least 1 and --controllers must name one",
                 ));
             }
-            let mut cfg = load_experiment(&experiment)?;
-            if let Some(s) = seed {
-                cfg.seed = s;
-            }
-            if let Some(d) = duration {
-                cfg.duration_s = d;
-            }
+            let mut cfg = exp.load()?;
             if let Some(n) = trials {
                 match &mut cfg.task {
                     mocomp_experiment::TaskConfig::Injection { trials, .. } => *trials = n,
                     _ => return Err(user("--trials applies to injection experiments only")),
                 }
             }
-            apply_segmenter(&mut cfg, segmenter, error_rate)?;
             cfg.validate().map_err(user)?;
             compare::run(&cfg, seeds, &controllers, &out, quiet)
         }
