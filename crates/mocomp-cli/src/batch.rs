@@ -23,7 +23,7 @@ pub fn run_all(
     let full: Mutex<Vec<Option<RunResult>>> = Mutex::new(vec![None; n]);
     let t0 = Instant::now();
     mocomp_core::parallel_for_each(cfgs.iter().enumerate().collect(), 2, |(i, c)| {
-        let r = mocomp_experiment::run(c, &mut |_| {});
+        let r = mocomp_experiment::run_with(c, crate::segmenters(), &mut |_| {});
         if let Ok(mut g) = metrics.lock() {
             g[i] = Some(
                 r.as_ref()

@@ -76,6 +76,10 @@ fn table(seeds: u64, seg: &SegmenterConfig, by_exp: &[Vec<Metrics>]) -> String {
     let seg_name = match seg {
         SegmenterConfig::Classical => "classical".to_string(),
         SegmenterConfig::Oracle { error_rate } => format!("oracle (error rate {error_rate})"),
+        SegmenterConfig::Unet { model, mode, .. } => format!(
+            "unet ({}, {mode:?})",
+            model.as_deref().unwrap_or("shipped model")
+        ),
     };
     let mut s = String::new();
     let _ = writeln!(s, "# Credibility: the paper's outcomes vs the twin's\n");

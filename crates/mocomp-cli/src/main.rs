@@ -4,13 +4,16 @@
 mod batch;
 mod compare;
 mod credibility;
+mod eval;
 mod figures;
 mod segment;
+mod unet;
 
 use anyhow::{Context, Result};
 use clap::{Args, Parser, Subcommand, ValueEnum};
 use mocomp_experiment::{
     output, presets, ControllerConfig, ExperimentConfig, ExperimentError, SegmenterConfig,
+    SegmenterFactory, UnetMode,
 };
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
@@ -28,9 +31,36 @@ struct Cli {
 }
 
 #[derive(Clone, Copy, ValueEnum, PartialEq, Eq, Debug)]
-enum SegArg {
+pub(crate) enum SegArg {
     Classical,
     Oracle,
+    Unet,
+}
+
+#[derive(Clone, Copy, ValueEnum, PartialEq, Eq, Debug)]
+pub(crate) enum UnetModeArg {
+    Realtime,
+    Full,
+}
+
+/// Segmenter choice shared by every command that segments.
+#[derive(Args, Clone, Debug)]
+pub(crate) struct SegOpts {
+    /// Segmenter (overrides the config).
+    #[arg(long, value_enum)]
+    pub segmenter: Option<SegArg>,
+    /// Wrong-scan rate of the oracle segmenter.
+    #[arg(long)]
+    pub error_rate: Option<f64>,
+    /// UNet weights (safetensors or MONAI .pth; default: the shipped model).
+    #[arg(long)]
+    pub model: Option<String>,
+    /// UNet architecture (table1, authors; default: from the model card).
+    #[arg(long)]
+    pub arch: Option<String>,
+    /// UNet input: a real-time band crop or the full B-scan.
+    #[arg(long, value_enum)]
+    pub unet_mode: Option<UnetModeArg>,
 }
 
 #[derive(Clone, Copy, ValueEnum, PartialEq, Eq, Debug)]
@@ -47,12 +77,8 @@ struct Overrides {
     /// Master seed, or first seed of a comparison (overrides the config).
     #[arg(long)]
     seed: Option<u64>,
-    /// Segmenter (overrides the config).
-    #[arg(long, value_enum)]
-    segmenter: Option<SegArg>,
-    /// Wrong-scan rate of the oracle segmenter.
-    #[arg(long)]
-    error_rate: Option<f64>,
+    #[command(flatten)]
+    seg: SegOpts,
     /// Simulated duration of a hold-distance run (s).
     #[arg(long)]
     duration: Option<f64>,
@@ -68,7 +94,7 @@ impl Overrides {
         if let Some(d) = self.duration {
             cfg.duration_s = d;
         }
-        apply_segmenter(&mut cfg, self.segmenter, self.error_rate)?;
+        apply_segmenter(&mut cfg, &self.seg)?;
         Ok(cfg)
     }
 }
@@ -100,9 +126,8 @@ enum Cmd {
         /// Image files or folders.
         #[arg(required = true)]
         inputs: Vec<PathBuf>,
-        /// Segmenter (only the classical one reads real images).
-        #[arg(long, value_enum, default_value = "classical")]
-        segmenter: SegArg,
+        #[command(flatten)]
+        seg: SegOpts,
         /// Accept any image size (default: the scan geometry, 1000 x 1024).
         #[arg(long)]
         any_size: bool,
@@ -142,12 +167,26 @@ enum Cmd {
         /// Seeds per experiment.
         #[arg(long, default_value_t = 20)]
         seeds: u64,
-        /// Segmenter.
-        #[arg(long, value_enum, default_value = "classical")]
-        segmenter: SegArg,
+        #[command(flatten)]
+        seg: SegOpts,
         /// Markdown file to write.
         #[arg(long, default_value = "docs/credibility.md")]
         out: PathBuf,
+    },
+    /// Segment held-out twin scenes and print per-class surface errors
+    /// (median, p95 row error per A-scan), needle-tip error and Dice.
+    EvalSegmenter {
+        #[command(flatten)]
+        seg: SegOpts,
+        /// Number of scenes.
+        #[arg(long, default_value_t = 20)]
+        scenes: usize,
+        /// First held-out scene.
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// Write eval.json here.
+        #[arg(long)]
+        out: Option<PathBuf>,
     },
 }
 
@@ -232,55 +271,100 @@ fn dispatch(cli: Cli) -> Result<()> {
         }
         Cmd::Segment {
             inputs,
-            segmenter,
+            seg,
             any_size,
             out,
         } => {
-            if segmenter != SegArg::Classical {
-                return Err(user("only the classical segmenter reads real images (the oracle needs the twin's ground truth)"));
+            let cfg = segmenter_config(&seg, SegmenterConfig::Classical)?;
+            if matches!(cfg, SegmenterConfig::Oracle { .. }) {
+                return Err(user("the oracle segmenter needs the twin's ground truth; real images have none (use classical or unet)"));
             }
-            segment::run(&inputs, any_size, &out)
+            let mut s = segmenters().make(&cfg, 0).map_err(user)?;
+            segment::run(&inputs, s.as_mut(), any_size, &out)
         }
-        Cmd::Credibility {
-            seeds,
-            segmenter,
+        Cmd::EvalSegmenter {
+            seg,
+            scenes,
+            seed,
             out,
         } => {
+            if scenes == 0 {
+                return Err(user("--scenes must be at least 1"));
+            }
+            let cfg = segmenter_config(&seg, SegmenterConfig::Classical)?;
+            eval::run(&cfg, scenes, seed, out.as_deref())
+        }
+        Cmd::Credibility { seeds, seg, out } => {
             if seeds == 0 {
                 return Err(user("--seeds must be at least 1"));
             }
-            let seg = match segmenter {
-                SegArg::Classical => SegmenterConfig::Classical,
-                SegArg::Oracle => SegmenterConfig::Oracle { error_rate: 0.0 },
-            };
+            let seg = segmenter_config(&seg, SegmenterConfig::Classical)?;
             credibility::run(seeds, seg, &out)
         }
     }
 }
 
-/// Applies `--segmenter` and `--error-rate`.
-fn apply_segmenter(
-    cfg: &mut ExperimentConfig,
-    segmenter: Option<SegArg>,
-    error_rate: Option<f64>,
-) -> Result<()> {
-    match (segmenter, error_rate) {
-        (Some(SegArg::Classical), None) => cfg.segmenter = SegmenterConfig::Classical,
-        (Some(SegArg::Classical), Some(_)) => {
-            return Err(user("--error-rate applies to the oracle segmenter only"))
-        }
-        (Some(SegArg::Oracle), r) => {
-            cfg.segmenter = SegmenterConfig::Oracle {
-                error_rate: r.unwrap_or(0.0),
+/// The segmenter `opts` selects, starting from `current` (the config's).
+pub(crate) fn segmenter_config(opts: &SegOpts, current: SegmenterConfig) -> Result<SegmenterConfig> {
+    let mut cfg = match opts.segmenter {
+        None => current,
+        Some(SegArg::Classical) => SegmenterConfig::Classical,
+        Some(SegArg::Oracle) => match current {
+            c @ SegmenterConfig::Oracle { .. } => c,
+            _ => SegmenterConfig::Oracle { error_rate: 0.0 },
+        },
+        Some(SegArg::Unet) => match current {
+            c @ SegmenterConfig::Unet { .. } => c,
+            _ => SegmenterConfig::Unet {
+                model: None,
+                arch: None,
+                mode: UnetMode::default(),
+            },
+        },
+    };
+    match &mut cfg {
+        SegmenterConfig::Oracle { error_rate } => {
+            if let Some(r) = opts.error_rate {
+                *error_rate = r;
             }
         }
-        (None, Some(r)) => match &mut cfg.segmenter {
-            SegmenterConfig::Oracle { error_rate } => *error_rate = r,
-            _ => return Err(user("--error-rate applies to the oracle segmenter only")),
-        },
-        (None, None) => {}
+        _ if opts.error_rate.is_some() => {
+            return Err(user("--error-rate applies to the oracle segmenter only"))
+        }
+        _ => {}
     }
+    match &mut cfg {
+        SegmenterConfig::Unet { model, arch, mode } => {
+            if opts.model.is_some() {
+                model.clone_from(&opts.model);
+            }
+            if opts.arch.is_some() {
+                arch.clone_from(&opts.arch);
+            }
+            if let Some(m) = opts.unet_mode {
+                *mode = match m {
+                    UnetModeArg::Realtime => UnetMode::Realtime,
+                    UnetModeArg::Full => UnetMode::Full,
+                };
+            }
+        }
+        _ if opts.model.is_some() || opts.arch.is_some() || opts.unet_mode.is_some() => {
+            return Err(user("--model, --arch and --unet-mode apply to --segmenter unet only"))
+        }
+        _ => {}
+    }
+    Ok(cfg)
+}
+
+/// Applies the segmenter options to a config.
+fn apply_segmenter(cfg: &mut ExperimentConfig, opts: &SegOpts) -> Result<()> {
+    cfg.segmenter = segmenter_config(opts, cfg.segmenter.clone())?;
     Ok(())
+}
+
+/// The segmenters this binary can build (the UNet with the `unet` feature).
+pub(crate) fn segmenters() -> &'static dyn SegmenterFactory {
+    unet::factory()
 }
 
 /// Selects a controller, keeping the config's own settings when it already
@@ -335,7 +419,10 @@ fn run_and_write(cfg: &ExperimentConfig, out: &Path, quiet: bool) -> Result<()> 
         .with_context(|| format!("cannot create output folder {}", out.display()))?;
     let pb = progress_bar(quiet, &format!("{} seed {}", cfg.name, cfg.seed));
     let t0 = Instant::now();
-    let res = mocomp_experiment::run(cfg, &mut |f| pb.set_position((f * 1000.0) as u64)).map_err(
+    let res = mocomp_experiment::run_with(cfg, segmenters(), &mut |f| {
+        pb.set_position((f * 1000.0) as u64)
+    })
+    .map_err(
         |e| match e {
             ExperimentError::Runtime(_) => anyhow::Error::new(e),
             other => user(other),

@@ -5,7 +5,8 @@
 use crate::user;
 use anyhow::{Context, Result};
 use mocomp_core::{BScan, Label, LabelMap, ScanGeometry};
-use mocomp_perception::ClassicalSegmenter;
+use mocomp_core::B5Scan;
+use mocomp_perception::Segmenter;
 use std::collections::BTreeMap;
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
@@ -124,12 +125,11 @@ pub(crate) fn overlay(img: &BScan, labels: &LabelMap) -> image::RgbImage {
 }
 
 /// Runs the command.
-pub fn run(inputs: &[PathBuf], any_size: bool, out: &Path) -> Result<()> {
+pub fn run(inputs: &[PathBuf], seg: &mut dyn Segmenter, any_size: bool, out: &Path) -> Result<()> {
     let files = collect(inputs)?;
     let g = ScanGeometry::default();
     std::fs::create_dir_all(out)
         .with_context(|| format!("cannot create output folder {}", out.display()))?;
-    let mut seg = ClassicalSegmenter::default();
     let (mut n_ilm, mut n_rpe, mut n_needle, mut n_cols) = (0usize, 0usize, 0usize, 0usize);
     for (path, stem) in &files {
         let grey = read_grey(path)?;
@@ -149,13 +149,25 @@ pub fn run(inputs: &[PathBuf], any_size: bool, out: &Path) -> Result<()> {
             )));
         }
         let img = BScan::from_row_major(w, h, grey.as_raw()).map_err(user)?;
-        let mut labels = LabelMap::zeros(w, h);
-        seg.segment_bscan(&img, &mut labels).map_err(user)?;
+        // One image is a one-B-scan "B5-scan" without timing or truth.
+        let scan = B5Scan {
+            seq: 0,
+            t_start_s: 0.0,
+            t_end_s: 0.0,
+            t_bscan_s: vec![0.0],
+            bscans: vec![img],
+            truth: None,
+        };
+        let mut out_labels = [LabelMap::zeros(w, h)];
+        seg.segment(&scan, &mut out_labels)
+            .map_err(|e| user(format!("{}: {e}", path.display())))?;
+        let [labels] = out_labels;
+        let img = &scan.bscans[0];
         let csv_path = out.join(format!("{stem}.csv"));
         std::fs::write(&csv_path, surfaces_csv(&labels))
             .with_context(|| format!("cannot write {}", csv_path.display()))?;
         let png_path = out.join(format!("{stem}_overlay.png"));
-        overlay(&img, &labels)
+        overlay(img, &labels)
             .save_with_format(&png_path, image::ImageFormat::Png)
             .with_context(|| format!("cannot write {}", png_path.display()))?;
         let count = |l: Label| (0..w).filter(|&c| labels.top_row(c, l).is_some()).count();

@@ -251,6 +251,31 @@ pub enum SegmenterConfig {
         #[serde(default)]
         error_rate: f64,
     },
+    /// The paper's UNet (needs a build with the `unet` feature of the CLI).
+    Unet {
+        /// Weights file (safetensors or MONAI `.pth`); the shipped model
+        /// when absent.
+        #[serde(default)]
+        model: Option<String>,
+        /// Architecture preset (`table1`, `authors`); read from the model
+        /// card next to the weights when absent.
+        #[serde(default)]
+        arch: Option<String>,
+        /// `realtime` (band crop, lateral decimation) or `full`.
+        #[serde(default)]
+        mode: UnetMode,
+    },
+}
+
+/// How the UNet sees a B-scan.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum UnetMode {
+    /// A full-resolution depth band around the retina, every 8th A-scan.
+    #[default]
+    Realtime,
+    /// The whole 1024 x 1000 B-scan, padded to 1024 x 1024.
+    Full,
 }
 
 /// Output sampling.

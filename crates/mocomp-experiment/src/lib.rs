@@ -7,13 +7,14 @@ pub mod metrics;
 pub mod output;
 pub mod presets;
 pub mod runner;
+pub mod scenes;
 
 pub use config::{
     ControllerConfig, Engage, ExperimentConfig, FaultConfig, SegmenterConfig, SupervisorConfig,
-    TaskConfig,
+    TaskConfig, UnetMode,
 };
 pub use metrics::Metrics;
-pub use runner::{run, Phase, RunResult, Sample, ScanEvent, TrialOutcome};
+pub use runner::{run, run_with, BuiltinSegmenters, Phase, SegmenterFactory, RunResult, Sample, ScanEvent, TrialOutcome};
 
 use thiserror::Error;
 

@@ -132,10 +132,36 @@ fn with_feedforward(v: TipVelocity, enabled: bool, c: &dyn Controller, t: f64) -
     }
 }
 
-fn make_segmenter(cfg: &SegmenterConfig, seed: u64) -> Box<dyn Segmenter> {
-    match cfg {
-        SegmenterConfig::Classical => Box::new(ClassicalSegmenter::default()),
-        SegmenterConfig::Oracle { error_rate } => Box::new(OracleSegmenter::new(*error_rate, seed)),
+/// Builds the segmenter a config names. The runner's own builds the
+/// classical and oracle segmenters; the CLI adds the UNet (whose crate this
+/// one does not depend on, so that experiments build without burn).
+pub trait SegmenterFactory {
+    fn make(
+        &self,
+        cfg: &SegmenterConfig,
+        seed: u64,
+    ) -> Result<Box<dyn Segmenter>, ExperimentError>;
+}
+
+/// The classical and oracle segmenters.
+pub struct BuiltinSegmenters;
+
+impl SegmenterFactory for BuiltinSegmenters {
+    fn make(
+        &self,
+        cfg: &SegmenterConfig,
+        seed: u64,
+    ) -> Result<Box<dyn Segmenter>, ExperimentError> {
+        match cfg {
+            SegmenterConfig::Classical => Ok(Box::new(ClassicalSegmenter::default())),
+            SegmenterConfig::Oracle { error_rate } => {
+                Ok(Box::new(OracleSegmenter::new(*error_rate, seed)))
+            }
+            SegmenterConfig::Unet { .. } => Err(ExperimentError::Config(
+                "segmenter.kind = \"unet\" needs the `mocomp` binary built with its `unet` feature"
+                    .into(),
+            )),
+        }
     }
 }
 
@@ -172,12 +198,22 @@ pub fn segmenter_name(cfg: &SegmenterConfig) -> &'static str {
     match cfg {
         SegmenterConfig::Classical => "classical",
         SegmenterConfig::Oracle { .. } => "oracle",
+        SegmenterConfig::Unet { .. } => "unet",
     }
 }
 
 /// Runs an experiment. `progress` receives the completed fraction.
 pub fn run(
     cfg: &ExperimentConfig,
+    progress: &mut dyn FnMut(f64),
+) -> Result<RunResult, ExperimentError> {
+    run_with(cfg, &BuiltinSegmenters, progress)
+}
+
+/// Runs an experiment with segmenters from `segmenters`.
+pub fn run_with(
+    cfg: &ExperimentConfig,
+    segmenters: &dyn SegmenterFactory,
     progress: &mut dyn FnMut(f64),
 ) -> Result<RunResult, ExperimentError> {
     cfg.validate()?;
@@ -217,7 +253,7 @@ pub fn run(
         };
         let first_sample = out.samples.len();
         let first_scan = out.scans.len();
-        let res = run_trial(cfg, trial, seed, trial_len_s, &mut out, &mut |f| {
+        let res = run_trial(cfg, segmenters, trial, seed, trial_len_s, &mut out, &mut |f| {
             progress((trial as f64 + f) / n_trials as f64)
         })?;
         // Errors of this trial.
@@ -462,6 +498,7 @@ impl CommandPath {
 /// One trial: a fresh eye, needle and robot.
 fn run_trial(
     cfg: &ExperimentConfig,
+    segmenters: &dyn SegmenterFactory,
     trial: usize,
     seed: u64,
     max_len_s: f64,
@@ -471,7 +508,7 @@ fn run_trial(
     let motion = Motion::new(&cfg.motion, seed, max_len_s + 1.0)
         .map_err(|e| ExperimentError::Config(e.to_string()))?;
     let mut controller = make_controller(&cfg.controller, &motion, cfg.duration_s.max(max_len_s))?;
-    let mut segmenter = make_segmenter(&cfg.segmenter, seed);
+    let mut segmenter = segmenters.make(&cfg.segmenter, seed)?;
     let mut twin = Twin::new(&cfg.twin, motion, seed, segmenter.needs_pixels())
         .map_err(|e| ExperimentError::Config(e.to_string()))?;
     let g = *twin.geometry();

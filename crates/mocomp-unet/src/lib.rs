@@ -9,11 +9,13 @@
 //! tract cannot train and burn's ndarray backend is 50x slower here.
 //! This crate is its own workspace member so nothing else waits for burn.
 
+pub mod card;
 pub mod net;
 pub mod segmenter;
 pub mod train;
 pub mod weights;
 
+pub use card::ModelCard;
 pub use net::{Unet, UnetConfig};
 pub use segmenter::{InferenceMode, UnetSegmenter};
 pub use weights::{read_state_dict, safetensors_bytes, RawTensor, StateDict};
