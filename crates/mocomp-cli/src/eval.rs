@@ -10,11 +10,22 @@ use std::time::Instant;
 use crate::user;
 
 /// Prints the figures and writes `eval.json` when `out` is given.
-pub fn run(cfg: &SegmenterConfig, scenes: usize, seed: u64, out: Option<&Path>) -> Result<()> {
+pub fn run(
+    cfg: &SegmenterConfig,
+    scenes: usize,
+    seed: u64,
+    out: Option<&Path>,
+    overlays: usize,
+) -> Result<()> {
     let mut seg = crate::segmenters().make(cfg, seed).map_err(user)?;
     let spec = TwinSpec::default();
     let pb = crate::progress_bar(false, &format!("{} on {scenes} scenes", seg.name()));
     pb.set_length(scenes as u64);
+    if let Some(dir) = out {
+        std::fs::create_dir_all(dir)
+            .with_context(|| format!("cannot create output folder {}", dir.display()))?;
+    }
+    let mut write_err: Option<String> = None;
     let t0 = Instant::now();
     let e = evaluate_segmenter(
         seg.as_mut(),
@@ -22,18 +33,33 @@ pub fn run(cfg: &SegmenterConfig, scenes: usize, seed: u64, out: Option<&Path>) 
         seed,
         scenes,
         &mut || t0.elapsed().as_secs_f64() * 1e3,
-        &mut |i| pb.set_position(i as u64),
+        &mut |i, scan, labels| {
+            pb.set_position(i as u64 + 1);
+            if let Some(dir) = out.filter(|_| i < overlays) {
+                let b = scan.bscans.len() / 2;
+                let p = dir.join(format!("scene{i:03}_overlay.png"));
+                let img = crate::segment::overlay(&scan.bscans[b], &labels[b]);
+                if let Err(e) = img.save_with_format(&p, image::ImageFormat::Png) {
+                    write_err.get_or_insert(format!("cannot write {}: {e}", p.display()));
+                }
+            }
+        },
     )
     .map_err(|e| anyhow::anyhow!("{e}"))?;
     pb.finish_and_clear();
+    if let Some(w) = write_err {
+        anyhow::bail!(w);
+    }
     print_eval(cfg, &e, seed);
     if let Some(dir) = out {
-        std::fs::create_dir_all(dir)
-            .with_context(|| format!("cannot create output folder {}", dir.display()))?;
         let p = dir.join("eval.json");
         let json = serde_json::to_string_pretty(&e)?;
         std::fs::write(&p, json).with_context(|| format!("cannot write {}", p.display()))?;
-        println!("  wrote {}", p.display());
+        println!(
+            "  wrote {} and the centre B-scan overlay of the first {} scene(s)",
+            p.display(),
+            overlays.min(scenes)
+        );
     }
     Ok(())
 }

@@ -184,9 +184,12 @@ enum Cmd {
         /// First held-out scene.
         #[arg(long, default_value_t = 0)]
         seed: u64,
-        /// Write eval.json here.
+        /// Write eval.json (and overlays) here.
         #[arg(long)]
         out: Option<PathBuf>,
+        /// Overlay PNGs of the first N scenes' centre B-scan (with --out).
+        #[arg(long, default_value_t = 4)]
+        overlays: usize,
     },
 }
 
@@ -287,12 +290,13 @@ fn dispatch(cli: Cli) -> Result<()> {
             scenes,
             seed,
             out,
+            overlays,
         } => {
             if scenes == 0 {
                 return Err(user("--scenes must be at least 1"));
             }
             let cfg = segmenter_config(&seg, SegmenterConfig::Classical)?;
-            eval::run(&cfg, scenes, seed, out.as_deref())
+            eval::run(&cfg, scenes, seed, out.as_deref(), overlays)
         }
         Cmd::Credibility { seeds, seg, out } => {
             if seeds == 0 {

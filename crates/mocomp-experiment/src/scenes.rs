@@ -134,7 +134,7 @@ pub fn evaluate_segmenter(
     first: u64,
     n: usize,
     clock_ms: &mut dyn FnMut() -> f64,
-    progress: &mut dyn FnMut(usize),
+    on_scene: &mut dyn FnMut(usize, &B5Scan, &[LabelMap]),
 ) -> Result<SegmenterEval, ExperimentError> {
     let g = spec.geometry;
     let mut labels: Vec<LabelMap> = (0..g.n_bscans)
@@ -192,7 +192,7 @@ pub fn evaluate_segmenter(
                 }
             }
         }
-        progress(i + 1);
+        on_scene(i, &scene.scan, &labels);
     }
     let frac = |m: usize, t: usize| if t == 0 { 0.0 } else { m as f64 / t as f64 };
     let dice = std::array::from_fn(|k| {
@@ -246,7 +246,7 @@ mod tests {
                 t += 1.0;
                 t
             },
-            &mut |_| {},
+            &mut |_, _, _| {},
         )
         .unwrap();
         assert_eq!(e.scenes, 3);

@@ -18,6 +18,7 @@ pub mod weights;
 pub use card::ModelCard;
 pub use net::{Unet, UnetConfig};
 pub use segmenter::{InferenceMode, UnetSegmenter};
+pub use train::{Batch, EpochReport, TrainConfig, TrainData, TrainState, Trainer};
 pub use weights::{read_state_dict, safetensors_bytes, RawTensor, StateDict};
 
 /// Errors of the network crate; every message names the file, key or field.

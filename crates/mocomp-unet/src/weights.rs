@@ -274,3 +274,19 @@ impl Unet {
         self.to_state_dict().values().map(|t| t.data.len()).sum()
     }
 }
+
+/// A read-only view of one parameter.
+pub enum ParamRef<'a> {
+    W4(&'a Param<Tensor<4>>),
+    W1(&'a Param<Tensor<1>>),
+}
+
+/// Visits every parameter with its MONAI key (clones share the tensors, so
+/// gradients of `net`'s parameters can be looked up on the views).
+pub fn for_each_param(net: &Unet, f: &mut dyn FnMut(String, ParamRef<'_>)) {
+    let mut n = net.clone();
+    walk(&mut n, &mut |k, s| match s {
+        Slot::W4(p) => f(k, ParamRef::W4(p)),
+        Slot::W1(p) => f(k, ParamRef::W1(p)),
+    });
+}
