@@ -4,9 +4,13 @@
 mod batch;
 mod compare;
 mod credibility;
+#[cfg(feature = "unet")]
+mod dataset;
 mod eval;
 mod figures;
 mod segment;
+#[cfg(feature = "unet")]
+mod train;
 mod unet;
 
 use anyhow::{Context, Result};
@@ -173,6 +177,50 @@ enum Cmd {
         #[arg(long, default_value = "docs/credibility.md")]
         out: PathBuf,
     },
+    /// Train a MONAI UNet (on twin scenes by default, or on labelled scans
+    /// in the authors' layout) and write safetensors + a model card.
+    Train {
+        /// Architecture (table1, authors).
+        #[arg(long, default_value = "table1")]
+        arch: String,
+        /// Dataset folder in the authors' layout (<session>/img/X.jpg with
+        /// <session>/ann/X.jpg.json); default: randomised twin scenes.
+        #[arg(long)]
+        data: Option<PathBuf>,
+        /// Twin training scenes (5 B-scans each).
+        #[arg(long, default_value_t = 200)]
+        scenes: usize,
+        /// Twin validation scenes.
+        #[arg(long, default_value_t = 8)]
+        val_scenes: usize,
+        #[arg(long, default_value_t = 12)]
+        epochs: usize,
+        /// Steps per epoch.
+        #[arg(long, default_value_t = 200)]
+        steps: usize,
+        #[arg(long, default_value_t = 4)]
+        batch: usize,
+        /// Adam learning rate.
+        #[arg(long, default_value_t = 1e-3)]
+        lr: f64,
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        /// Early stopping: epochs without a better validation loss.
+        #[arg(long, default_value_t = 3)]
+        patience: usize,
+        /// Start from these weights (fine-tuning).
+        #[arg(long)]
+        init: Option<PathBuf>,
+        /// Checkpoint folder (written after every epoch).
+        #[arg(long, default_value = "out/train-checkpoint")]
+        checkpoint: PathBuf,
+        /// Resume from the checkpoint folder.
+        #[arg(long)]
+        resume: bool,
+        /// Output weights (the model card goes next to it as .json).
+        #[arg(long, default_value = "out/unet.safetensors")]
+        out: PathBuf,
+    },
     /// Segment held-out twin scenes and print per-class surface errors
     /// (median, p95 row error per A-scan), needle-tip error and Dice.
     EvalSegmenter {
@@ -284,6 +332,49 @@ fn dispatch(cli: Cli) -> Result<()> {
             }
             let mut s = segmenters().make(&cfg, 0).map_err(user)?;
             segment::run(&inputs, s.as_mut(), any_size, &out)
+        }
+        Cmd::Train {
+            arch,
+            data,
+            scenes,
+            val_scenes,
+            epochs,
+            steps,
+            batch,
+            lr,
+            seed,
+            patience,
+            init,
+            checkpoint,
+            resume,
+            out,
+        } => {
+            #[cfg(feature = "unet")]
+            {
+                train::run(&train::TrainArgs {
+                    arch,
+                    data,
+                    scenes,
+                    val_scenes,
+                    epochs,
+                    steps,
+                    batch,
+                    lr,
+                    seed,
+                    patience,
+                    init,
+                    checkpoint,
+                    resume,
+                    out,
+                    command: train::command_line(),
+                })
+            }
+            #[cfg(not(feature = "unet"))]
+            {
+                let _ = (arch, data, scenes, val_scenes, epochs, steps, batch, lr, seed);
+                let _ = (patience, init, checkpoint, resume, out);
+                Err(user("this mocomp was built without the `unet` feature; rebuild with `--features unet`"))
+            }
         }
         Cmd::EvalSegmenter {
             seg,

@@ -73,7 +73,7 @@ fn collect(inputs: &[PathBuf]) -> Result<Vec<(PathBuf, String)>> {
 }
 
 /// Reads an image file as 8-bit grey (16-bit images are scaled down).
-fn read_grey(path: &Path) -> Result<image::GrayImage> {
+pub(crate) fn read_grey(path: &Path) -> Result<image::GrayImage> {
     let reader = image::ImageReader::open(path)
         .map_err(|e| user(format!("cannot open image {}: {e}", path.display())))?
         .with_guessed_format()

@@ -15,7 +15,7 @@ mod twin;
 
 pub use anatomy::{AnatomySpec, Eye};
 pub use motion::{parse_trajectory_csv, Motion, MotionSpec};
-pub use render::{NeedlePose, Renderer};
+pub use render::{NeedlePose, Renderer, NEEDLE_BAND_ROWS, RPE_BAND_ROWS};
 pub use robot::RobotSpec;
 pub use timing::TimingSpec;
 pub use twin::{NeedleSpec, TissueSpec, Twin, TwinSpec, TwinTruth, DT_S};

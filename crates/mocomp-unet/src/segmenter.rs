@@ -118,20 +118,7 @@ impl UnetSegmenter {
                 band_rows,
                 rows_above,
                 decimate,
-            } => {
-                let used = a_scans.div_ceil(decimate);
-                let cols = used.div_ceil(m) * m;
-                let top = retina_top_row(bscans, decimate);
-                let band = band_rows.min(rows.div_ceil(m) * m);
-                let row0 = top.saturating_sub(rows_above).min(rows.saturating_sub(band));
-                Window {
-                    row0,
-                    rows: band,
-                    cols,
-                    col_offset: (cols - used) / 2,
-                    decimate,
-                }
-            }
+            } => realtime_window(bscans, band_rows, rows_above, decimate, m),
         }
     }
 
@@ -171,17 +158,7 @@ impl UnetSegmenter {
         self.input.clear();
         self.input.resize(n * h * wc, 0.0);
         for (b, img) in bscans.iter().enumerate() {
-            let plane = &mut self.input[b * h * wc..(b + 1) * h * wc];
-            for j in 0..wc {
-                let Some(col) = source_col(&w, j, a_scans) else {
-                    continue;
-                };
-                let a = img.a_scan(col);
-                let r_end = (w.row0 + h).min(rows);
-                for (r, &v) in a[w.row0..r_end].iter().enumerate() {
-                    plane[r * wc + j] = v as f32;
-                }
-            }
+            fill_window(img, &w, &mut self.input[b * h * wc..(b + 1) * h * wc]);
         }
         let x = Tensor::<4>::from_data(
             TensorData::new(std::mem::take(&mut self.input), [n, 1, h, wc]),
@@ -225,8 +202,52 @@ impl UnetSegmenter {
     }
 }
 
+/// The real-time window for these B-scans: `band_rows` rows starting
+/// `rows_above` above the detected retina top, every `decimate`-th A-scan,
+/// the width padded to a multiple of `multiple`.
+pub fn realtime_window(
+    bscans: &[BScan],
+    band_rows: usize,
+    rows_above: usize,
+    decimate: usize,
+    multiple: usize,
+) -> Window {
+    let (a_scans, rows) = (bscans[0].a_scans(), bscans[0].rows());
+    let used = a_scans.div_ceil(decimate);
+    let cols = used.div_ceil(multiple) * multiple;
+    let top = retina_top_row(bscans, decimate);
+    let band = band_rows.min(rows.div_ceil(multiple) * multiple);
+    let row0 = top
+        .saturating_sub(rows_above)
+        .min(rows.saturating_sub(band));
+    Window {
+        row0,
+        rows: band,
+        cols,
+        col_offset: (cols - used) / 2,
+        decimate,
+    }
+}
+
+/// Copies the window of `img` into `plane` (`w.rows x w.cols`, row-major,
+/// zeros outside the image).
+pub fn fill_window(img: &BScan, w: &Window, plane: &mut [f32]) {
+    let (a_scans, rows) = (img.a_scans(), img.rows());
+    plane.fill(0.0);
+    for j in 0..w.cols {
+        let Some(col) = source_col(w, j, a_scans) else {
+            continue;
+        };
+        let a = img.a_scan(col);
+        let r_end = (w.row0 + w.rows).min(rows);
+        for (r, &v) in a[w.row0.min(r_end)..r_end].iter().enumerate() {
+            plane[r * w.cols + j] = v as f32;
+        }
+    }
+}
+
 /// The A-scan an input column reads, if any (padding columns read none).
-fn source_col(w: &Window, j: usize, a_scans: usize) -> Option<usize> {
+pub fn source_col(w: &Window, j: usize, a_scans: usize) -> Option<usize> {
     let jj = j.checked_sub(w.col_offset)?;
     let col = jj * w.decimate + w.decimate / 2;
     if jj * w.decimate >= a_scans {

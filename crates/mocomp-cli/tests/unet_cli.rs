@@ -1,0 +1,121 @@
+//! The UNet through the binary: train (tiny), model card, eval-segmenter,
+//! segment, the closed loop, and bad weights answered with exit code 2.
+#![cfg(feature = "unet")]
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+
+fn mocomp(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_mocomp"))
+        .args(args)
+        .output()
+        .expect("the mocomp binary runs")
+}
+
+fn tmp(name: &str) -> PathBuf {
+    let d = Path::new(env!("CARGO_TARGET_TMPDIR")).join(name);
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).unwrap();
+    d
+}
+
+fn ok(out: &Output) -> String {
+    let so = String::from_utf8_lossy(&out.stdout).into_owned();
+    assert!(
+        out.status.success(),
+        "stdout: {so}\nstderr: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    so
+}
+
+fn user_error(out: &Output, needle: &str) {
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(2), "stderr: {err}");
+    assert!(err.contains(needle), "expected `{needle}` in: {err}");
+    assert!(!err.contains("panicked"), "stderr: {err}");
+}
+
+fn fixture(name: &str) -> String {
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("../mocomp-unet/tests/fixtures")
+        .join(name)
+        .to_string_lossy()
+        .into_owned()
+}
+
+#[test]
+fn train_writes_weights_and_a_card_that_eval_and_the_loop_use() {
+    let d = tmp("unet-train");
+    let w = d.join("tiny.safetensors");
+    let ws = w.to_string_lossy().into_owned();
+    let ck = d.join("ck").to_string_lossy().into_owned();
+    let so = ok(&mocomp(&[
+        "train", "--arch", "table1", "--scenes", "1", "--val-scenes", "1", "--epochs", "1",
+        "--steps", "1", "--batch", "1", "--checkpoint", &ck, "--out", &ws,
+    ]));
+    assert!(so.contains("epoch  1:"), "{so}");
+    let card: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(d.join("tiny.json")).unwrap()).unwrap();
+    assert_eq!(card["architecture"]["channels"][5], 512);
+    assert!(card["command"].as_str().unwrap().contains("train --arch table1"));
+    assert_eq!(card["validation"].as_array().unwrap().len(), 1);
+    // The card tells eval-segmenter the architecture.
+    let so = ok(&mocomp(&[
+        "eval-segmenter", "--segmenter", "unet", "--model", &ws, "--scenes", "1",
+    ]));
+    assert!(so.contains("ILM surface: median"), "{so}");
+    // And the loop runs with it (an untrained net: the supervisor copes).
+    let out = d.join("run").to_string_lossy().into_owned();
+    let so = ok(&mocomp(&[
+        "run", "paper-fig4a", "--segmenter", "unet", "--model", &ws, "--duration", "2",
+        "--controller", "predictive", "--quiet", "--out", &out,
+    ]));
+    assert!(so.contains("segmenter unet"), "{so}");
+}
+
+#[test]
+fn monai_weights_without_a_card_need_an_architecture() {
+    let w = fixture("table1.safetensors");
+    user_error(
+        &mocomp(&["eval-segmenter", "--segmenter", "unet", "--model", &w, "--scenes", "1"]),
+        "pass --arch",
+    );
+    user_error(
+        &mocomp(&[
+            "eval-segmenter", "--segmenter", "unet", "--model", &w, "--arch", "authors",
+            "--scenes", "1",
+        ]),
+        "tensor `model.0.conv.unit0.conv.weight` is missing",
+    );
+    user_error(
+        &mocomp(&["eval-segmenter", "--segmenter", "unet", "--model", "/nonexistent.pth", "--arch", "table1"]),
+        "/nonexistent.pth not found",
+    );
+    user_error(
+        &mocomp(&["eval-segmenter", "--segmenter", "unet", "--model", &w, "--arch", "resnet"]),
+        "unknown architecture `resnet`",
+    );
+    user_error(
+        &mocomp(&["eval-segmenter", "--model", &w]),
+        "apply to --segmenter unet only",
+    );
+}
+
+#[test]
+fn segment_reads_images_with_the_unet() {
+    let d = tmp("unet-segment");
+    let img = image::GrayImage::from_fn(1000, 1024, |x, y| {
+        image::Luma([if y > 400 && y < 560 { 180 } else { (x % 7) as u8 * 3 }])
+    });
+    let p = d.join("scan.png");
+    img.save(&p).unwrap();
+    let out = d.join("out").to_string_lossy().into_owned();
+    let so = ok(&mocomp(&[
+        "segment", p.to_str().unwrap(), "--segmenter", "unet", "--model",
+        &fixture("table1.safetensors"), "--arch", "table1", "--out", &out,
+    ]));
+    assert!(so.contains("segmented 1 image"), "{so}");
+    assert!(Path::new(&out).join("scan_overlay.png").is_file());
+    assert!(Path::new(&out).join("scan.csv").is_file());
+}
