@@ -59,13 +59,13 @@ fn polyline_rows(points: &[[f64; 2]], width: usize, rows: &mut [Option<f64>]) {
         if c1 < 0 {
             continue;
         }
-        for c in c0..=c1 as usize {
+        for (c, slot) in rows.iter_mut().enumerate().take(c1 as usize + 1).skip(c0) {
             let y = if (x1 - x0).abs() < 1e-9 {
                 y0.min(y1)
             } else {
                 y0 + (y1 - y0) * (c as f64 - x0) / (x1 - x0)
             };
-            rows[c] = Some(rows[c].map_or(y, |r: f64| r.min(y)));
+            *slot = Some(slot.map_or(y, |r: f64| r.min(y)));
         }
     }
 }
@@ -103,6 +103,8 @@ pub fn labels_from_annotation(json: &str, source: &str) -> Result<LabelMap> {
     }
     let mut lab = LabelMap::zeros(w, h);
     let row = |v: f64| (v.round().max(0.0) as usize).min(h);
+    // Three per-column surfaces are read at `c`: an index loop is clearest.
+    #[allow(clippy::needless_range_loop)]
     for c in 0..w {
         let a = lab.a_scan_mut(c);
         let rpe = surf[2][c].map(row);
@@ -123,7 +125,12 @@ pub fn labels_from_annotation(json: &str, source: &str) -> Result<LabelMap> {
 /// Image/annotation pairs of a dataset in the authors' layout.
 pub fn find_pairs(root: &Path) -> Result<Vec<(PathBuf, PathBuf)>> {
     let mut sessions: Vec<PathBuf> = std::fs::read_dir(root)
-        .map_err(|e| user(format!("cannot read dataset folder {}: {e}", root.display())))?
+        .map_err(|e| {
+            user(format!(
+                "cannot read dataset folder {}: {e}",
+                root.display()
+            ))
+        })?
         .filter_map(|e| e.ok().map(|e| e.path()))
         .filter(|p| p.join("ann").is_dir())
         .collect();
@@ -183,7 +190,10 @@ pub fn load_supervisely(root: &Path) -> Result<Vec<(BScan, LabelMap)>> {
                 lab.rows()
             )));
         }
-        out.push((BScan::from_row_major(w, h, grey.as_raw()).map_err(user)?, lab));
+        out.push((
+            BScan::from_row_major(w, h, grey.as_raw()).map_err(user)?,
+            lab,
+        ));
     }
     Ok(out)
 }
@@ -214,8 +224,9 @@ impl PoolData {
                 continue;
             };
             let a = lab.a_scan(col);
-            let r_end = (w.row0 + w.rows).min(img.rows());
-            for (r, &v) in a[w.row0.min(r_end)..r_end].iter().enumerate() {
+            let r0 = w.row0[j];
+            let r_end = (r0 + w.rows).min(img.rows());
+            for (r, &v) in a[r0.min(r_end)..r_end].iter().enumerate() {
                 y[r * w.cols + j] = v;
             }
         }
@@ -241,20 +252,33 @@ impl TrainData for PoolData {
             } else {
                 1
             };
-            // Band placement as at inference, jittered by +-64 rows.
-            let base = realtime_window(std::slice::from_ref(img), h, self.rows_above, d, 32);
-            let jit = rng.range(-64.0, 64.0).round() as isize;
-            let row0 = (base.row0 as isize + jit).clamp(0, (img.rows() - h.min(img.rows())) as isize)
-                as usize;
             let used = a_scans.div_ceil(d);
-            let col_offset = if used <= wc {
-                (wc - used) / 2
+            // Where the decimated image is wider than the crop, a random
+            // window of it (a view shifted by whole decimated columns).
+            let shift = if used > wc {
+                rng.below(used - wc + 1) * d
             } else {
                 0
             };
-            // Where the decimated image is wider than the crop, a random
-            // window of it: shift by whole decimated columns.
-            let mut w = Window {
+            let (img, lab) = if shift > 0 {
+                (shift_cols(img, shift), shift_label_cols(lab, shift))
+            } else {
+                (img.clone(), lab.clone())
+            };
+            // The band as the loop places it (at decimation 8), followed
+            // column by column, jittered by +-64 rows.
+            let base = realtime_window(std::slice::from_ref(&img), h, self.rows_above, 8, 32);
+            let jit = rng.range(-64.0, 64.0).round() as isize;
+            let max0 = img.rows().saturating_sub(h) as isize;
+            let col_offset = if used <= wc { (wc - used) / 2 } else { 0 };
+            let row0 = (0..wc)
+                .map(|j| {
+                    let src = (j.saturating_sub(col_offset) * d + d / 2).min(a_scans - 1);
+                    let jj = (base.col_offset + src / 8).min(base.cols - 1);
+                    (base.row0[jj] as isize + jit).clamp(0, max0) as usize
+                })
+                .collect();
+            let w = Window {
                 row0,
                 rows: h,
                 cols: wc,
@@ -266,16 +290,7 @@ impl TrainData for PoolData {
                 &mut x[b * plane..(b + 1) * plane],
                 &mut y[b * plane..(b + 1) * plane],
             );
-            if used > wc {
-                let start = rng.below(used - wc + 1);
-                // Emulate the shift by cropping a shifted view.
-                let shifted = shift_cols(img, start * d);
-                let shifted_lab = shift_label_cols(lab, start * d);
-                w.col_offset = 0;
-                self.crop(&shifted, &shifted_lab, &w, xs, ys);
-            } else {
-                self.crop(img, lab, &w, xs, ys);
-            }
+            self.crop(&img, &lab, &w, xs, ys);
             let gain = rng.range(0.8, 1.2) as f32;
             let off = rng.range(-15.0, 15.0) as f32;
             for v in xs.iter_mut() {
@@ -377,7 +392,9 @@ mod tests {
 
     #[test]
     fn bad_annotations_are_named() {
-        let e = labels_from_annotation("{", "x.json").unwrap_err().to_string();
+        let e = labels_from_annotation("{", "x.json")
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("x.json"), "{e}");
         let e = labels_from_annotation(&ANN.replace("\"rpe\"", "\"iris\""), "y.json")
             .unwrap_err()
@@ -390,7 +407,8 @@ mod tests {
     /// polyline.
     #[test]
     fn the_authors_annotations_rasterise() {
-        let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../../shared/data/authors-annotations");
+        let root =
+            Path::new(env!("CARGO_MANIFEST_DIR")).join("../../../shared/data/authors-annotations");
         let mut files = Vec::new();
         if let Ok(rd) = std::fs::read_dir(&root) {
             for s in rd.flatten() {

@@ -371,7 +371,9 @@ fn dispatch(cli: Cli) -> Result<()> {
             }
             #[cfg(not(feature = "unet"))]
             {
-                let _ = (arch, data, scenes, val_scenes, epochs, steps, batch, lr, seed);
+                let _ = (
+                    arch, data, scenes, val_scenes, epochs, steps, batch, lr, seed,
+                );
                 let _ = (patience, init, checkpoint, resume, out);
                 Err(user("this mocomp was built without the `unet` feature; rebuild with `--features unet`"))
             }
@@ -400,7 +402,10 @@ fn dispatch(cli: Cli) -> Result<()> {
 }
 
 /// The segmenter `opts` selects, starting from `current` (the config's).
-pub(crate) fn segmenter_config(opts: &SegOpts, current: SegmenterConfig) -> Result<SegmenterConfig> {
+pub(crate) fn segmenter_config(
+    opts: &SegOpts,
+    current: SegmenterConfig,
+) -> Result<SegmenterConfig> {
     let mut cfg = match opts.segmenter {
         None => current,
         Some(SegArg::Classical) => SegmenterConfig::Classical,
@@ -444,7 +449,9 @@ pub(crate) fn segmenter_config(opts: &SegOpts, current: SegmenterConfig) -> Resu
             }
         }
         _ if opts.model.is_some() || opts.arch.is_some() || opts.unet_mode.is_some() => {
-            return Err(user("--model, --arch and --unet-mode apply to --segmenter unet only"))
+            return Err(user(
+                "--model, --arch and --unet-mode apply to --segmenter unet only",
+            ))
         }
         _ => {}
     }
@@ -517,12 +524,10 @@ fn run_and_write(cfg: &ExperimentConfig, out: &Path, quiet: bool) -> Result<()> 
     let res = mocomp_experiment::run_with(cfg, segmenters(), &mut |f| {
         pb.set_position((f * 1000.0) as u64)
     })
-    .map_err(
-        |e| match e {
-            ExperimentError::Runtime(_) => anyhow::Error::new(e),
-            other => user(other),
-        },
-    )?;
+    .map_err(|e| match e {
+        ExperimentError::Runtime(_) => anyhow::Error::new(e),
+        other => user(other),
+    })?;
     pb.finish_and_clear();
     let wall = t0.elapsed().as_secs_f64();
     let write = |name: &str, data: &[u8]| -> Result<()> {

@@ -4,8 +4,8 @@
 
 use crate::user;
 use anyhow::{Context, Result};
-use mocomp_core::{BScan, Label, LabelMap, ScanGeometry};
 use mocomp_core::B5Scan;
+use mocomp_core::{BScan, Label, LabelMap, ScanGeometry};
 use mocomp_perception::Segmenter;
 use std::collections::BTreeMap;
 use std::fmt::Write as _;

@@ -55,7 +55,9 @@ fn twin_pool(
 pub fn run(a: &TrainArgs) -> Result<()> {
     let arch = UnetConfig::preset(&a.arch).map_err(user)?;
     if a.batch == 0 || a.scenes == 0 || a.val_scenes == 0 {
-        return Err(user("--batch, --scenes and --val-scenes must be at least 1"));
+        return Err(user(
+            "--batch, --scenes and --val-scenes must be at least 1",
+        ));
     }
     let cfg = TrainConfig {
         architecture: arch.clone(),
@@ -97,7 +99,13 @@ pub fn run(a: &TrainArgs) -> Result<()> {
                 }
             }
             if val.is_empty() {
-                val.push(train[0].clone());
+                // Fewer than 10 scans: hold out the last one (or, with a
+                // single scan, validate on it and say so).
+                match train.len() {
+                    0 => return Err(user("the dataset holds no labelled scans")),
+                    1 => val.push(train[0].clone()),
+                    _ => val.extend(train.pop()),
+                }
             }
             let desc = format!(
                 "labelled scans from {} ({} train, {} validation; every 10th is validation)",
@@ -191,8 +199,7 @@ fn write_model(t: &Trainer, data: &PoolData, a: &TrainArgs) -> Result<()> {
     use mocomp_unet::TrainData;
     let s = &t.state;
     if let Some(dir) = a.out.parent().filter(|p| !p.as_os_str().is_empty()) {
-        std::fs::create_dir_all(dir)
-            .with_context(|| format!("cannot create {}", dir.display()))?;
+        std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
     }
     let bytes = mocomp_unet::safetensors_bytes(t.best_weights(), None).map_err(user)?;
     std::fs::write(&a.out, bytes).with_context(|| format!("cannot write {}", a.out.display()))?;

@@ -65,9 +65,8 @@ mod imp {
 
     pub fn load(path: &Path, cfg: &UnetConfig) -> Result<Unet, ExperimentError> {
         let sd = mocomp_unet::read_state_dict(path).map_err(cfg_err)?;
-        Unet::from_state_dict(cfg, &sd, &mocomp_unet::cpu()).map_err(|e| {
-            cfg_err(format!("{}: {e}", path.display()))
-        })
+        Unet::from_state_dict(cfg, &sd, &mocomp_unet::cpu())
+            .map_err(|e| cfg_err(format!("{}: {e}", path.display())))
     }
 
     impl SegmenterFactory for CliSegmenters {

@@ -43,6 +43,8 @@ fn algorithm_crates_stay_pure() {
         "indicatif",
         "anyhow",
         "toml",
+        "mocomp-unet",
+        "burn",
     ];
     for krate in ["mocomp-core", "mocomp-perception", "mocomp-control"] {
         let d = deps(krate);
@@ -50,6 +52,22 @@ fn algorithm_crates_stay_pure() {
         for f in forbidden {
             assert!(!d.iter().any(|x| x == f), "{krate} depends on {f}");
         }
+    }
+    // The network (burn) stays out of everything but itself and the binary,
+    // so experiments build without it.
+    for krate in ["mocomp-twin", "mocomp-experiment", "mocomp-plot"] {
+        let d = deps(krate);
+        for f in ["mocomp-unet", "burn"] {
+            assert!(!d.iter().any(|x| x == f), "{krate} depends on {f}");
+        }
+    }
+    // The network crate reads weights but knows nothing of the twin,
+    // experiments or the CLI.
+    for f in ["mocomp-twin", "mocomp-experiment", "mocomp-cli", "mocomp-control"] {
+        assert!(
+            !deps("mocomp-unet").iter().any(|x| x == f),
+            "mocomp-unet depends on {f}"
+        );
     }
     // The twin is a device implementation: it may use core, nothing above.
     for f in [

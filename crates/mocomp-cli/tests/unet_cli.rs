@@ -51,25 +51,60 @@ fn train_writes_weights_and_a_card_that_eval_and_the_loop_use() {
     let ws = w.to_string_lossy().into_owned();
     let ck = d.join("ck").to_string_lossy().into_owned();
     let so = ok(&mocomp(&[
-        "train", "--arch", "table1", "--scenes", "1", "--val-scenes", "1", "--epochs", "1",
-        "--steps", "1", "--batch", "1", "--checkpoint", &ck, "--out", &ws,
+        "train",
+        "--arch",
+        "table1",
+        "--scenes",
+        "1",
+        "--val-scenes",
+        "1",
+        "--epochs",
+        "1",
+        "--steps",
+        "1",
+        "--batch",
+        "1",
+        "--checkpoint",
+        &ck,
+        "--out",
+        &ws,
     ]));
     assert!(so.contains("epoch  1:"), "{so}");
     let card: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(d.join("tiny.json")).unwrap()).unwrap();
     assert_eq!(card["architecture"]["channels"][5], 512);
-    assert!(card["command"].as_str().unwrap().contains("train --arch table1"));
+    assert!(card["command"]
+        .as_str()
+        .unwrap()
+        .contains("train --arch table1"));
     assert_eq!(card["validation"].as_array().unwrap().len(), 1);
     // The card tells eval-segmenter the architecture.
     let so = ok(&mocomp(&[
-        "eval-segmenter", "--segmenter", "unet", "--model", &ws, "--scenes", "1",
+        "eval-segmenter",
+        "--segmenter",
+        "unet",
+        "--model",
+        &ws,
+        "--scenes",
+        "1",
     ]));
     assert!(so.contains("ILM surface: median"), "{so}");
     // And the loop runs with it (an untrained net: the supervisor copes).
     let out = d.join("run").to_string_lossy().into_owned();
     let so = ok(&mocomp(&[
-        "run", "paper-fig4a", "--segmenter", "unet", "--model", &ws, "--duration", "2",
-        "--controller", "predictive", "--quiet", "--out", &out,
+        "run",
+        "paper-fig4a",
+        "--segmenter",
+        "unet",
+        "--model",
+        &ws,
+        "--duration",
+        "2",
+        "--controller",
+        "predictive",
+        "--quiet",
+        "--out",
+        &out,
     ]));
     assert!(so.contains("segmenter unet"), "{so}");
 }
@@ -78,22 +113,53 @@ fn train_writes_weights_and_a_card_that_eval_and_the_loop_use() {
 fn monai_weights_without_a_card_need_an_architecture() {
     let w = fixture("table1.safetensors");
     user_error(
-        &mocomp(&["eval-segmenter", "--segmenter", "unet", "--model", &w, "--scenes", "1"]),
+        &mocomp(&[
+            "eval-segmenter",
+            "--segmenter",
+            "unet",
+            "--model",
+            &w,
+            "--scenes",
+            "1",
+        ]),
         "pass --arch",
     );
     user_error(
         &mocomp(&[
-            "eval-segmenter", "--segmenter", "unet", "--model", &w, "--arch", "authors",
-            "--scenes", "1",
+            "eval-segmenter",
+            "--segmenter",
+            "unet",
+            "--model",
+            &w,
+            "--arch",
+            "authors",
+            "--scenes",
+            "1",
         ]),
         "tensor `model.0.conv.unit0.conv.weight` is missing",
     );
     user_error(
-        &mocomp(&["eval-segmenter", "--segmenter", "unet", "--model", "/nonexistent.pth", "--arch", "table1"]),
+        &mocomp(&[
+            "eval-segmenter",
+            "--segmenter",
+            "unet",
+            "--model",
+            "/nonexistent.pth",
+            "--arch",
+            "table1",
+        ]),
         "/nonexistent.pth not found",
     );
     user_error(
-        &mocomp(&["eval-segmenter", "--segmenter", "unet", "--model", &w, "--arch", "resnet"]),
+        &mocomp(&[
+            "eval-segmenter",
+            "--segmenter",
+            "unet",
+            "--model",
+            &w,
+            "--arch",
+            "resnet",
+        ]),
         "unknown architecture `resnet`",
     );
     user_error(
@@ -106,16 +172,84 @@ fn monai_weights_without_a_card_need_an_architecture() {
 fn segment_reads_images_with_the_unet() {
     let d = tmp("unet-segment");
     let img = image::GrayImage::from_fn(1000, 1024, |x, y| {
-        image::Luma([if y > 400 && y < 560 { 180 } else { (x % 7) as u8 * 3 }])
+        image::Luma([if y > 400 && y < 560 {
+            180
+        } else {
+            (x % 7) as u8 * 3
+        }])
     });
     let p = d.join("scan.png");
     img.save(&p).unwrap();
     let out = d.join("out").to_string_lossy().into_owned();
     let so = ok(&mocomp(&[
-        "segment", p.to_str().unwrap(), "--segmenter", "unet", "--model",
-        &fixture("table1.safetensors"), "--arch", "table1", "--out", &out,
+        "segment",
+        p.to_str().unwrap(),
+        "--segmenter",
+        "unet",
+        "--model",
+        &fixture("table1.safetensors"),
+        "--arch",
+        "table1",
+        "--out",
+        &out,
     ]));
     assert!(so.contains("segmented 1 image"), "{so}");
     assert!(Path::new(&out).join("scan_overlay.png").is_file());
     assert!(Path::new(&out).join("scan.csv").is_file());
+}
+
+#[test]
+fn train_reads_the_authors_dataset_layout() {
+    let d = tmp("unet-supervisely");
+    let (img_dir, ann_dir) = (d.join("sess1/img"), d.join("sess1/ann"));
+    std::fs::create_dir_all(&img_dir).unwrap();
+    std::fs::create_dir_all(&ann_dir).unwrap();
+    for i in 0..2 {
+        let ilm = 300 + 20 * i;
+        let img = image::GrayImage::from_fn(1000, 1024, |_, y| {
+            image::Luma([if y >= ilm && y < ilm + 140 { 170 } else { 25 }])
+        });
+        img.save(img_dir.join(format!("s{i}.jpg"))).unwrap();
+        let ann = format!(
+            r#"{{"description":"","tags":[],"size":{{"height":1024,"width":1000}},"objects":[
+            {{"classTitle":"ilm","geometryType":"line","points":{{"exterior":[[0,{ilm}],[999,{ilm}]],"interior":[]}}}},
+            {{"classTitle":"rpe","geometryType":"line","points":{{"exterior":[[0,{r}],[999,{r}]],"interior":[]}}}}]}}"#,
+            r = ilm + 140
+        );
+        std::fs::write(ann_dir.join(format!("s{i}.jpg.json")), ann).unwrap();
+    }
+    let w = d.join("real.safetensors").to_string_lossy().into_owned();
+    let ck = d.join("ck").to_string_lossy().into_owned();
+    let so = ok(&mocomp(&[
+        "train",
+        "--data",
+        d.to_str().unwrap(),
+        "--epochs",
+        "1",
+        "--steps",
+        "1",
+        "--batch",
+        "1",
+        "--checkpoint",
+        &ck,
+        "--out",
+        &w,
+    ]));
+    assert!(so.contains("epoch  1:"), "{so}");
+    let card = std::fs::read_to_string(d.join("real.json")).unwrap();
+    assert!(card.contains("1 train, 1 validation"), "{card}");
+    // An annotation without its image is named.
+    std::fs::write(ann_dir.join("lost.jpg.json"), "{}").unwrap();
+    user_error(
+        &mocomp(&[
+            "train",
+            "--data",
+            d.to_str().unwrap(),
+            "--epochs",
+            "1",
+            "--out",
+            &w,
+        ]),
+        "has no image",
+    );
 }

@@ -14,7 +14,10 @@ pub use config::{
     TaskConfig, UnetMode,
 };
 pub use metrics::Metrics;
-pub use runner::{run, run_with, BuiltinSegmenters, Phase, SegmenterFactory, RunResult, Sample, ScanEvent, TrialOutcome};
+pub use runner::{
+    run, run_with, BuiltinSegmenters, Phase, RunResult, Sample, ScanEvent, SegmenterFactory,
+    TrialOutcome,
+};
 
 use thiserror::Error;
 

@@ -136,11 +136,8 @@ fn with_feedforward(v: TipVelocity, enabled: bool, c: &dyn Controller, t: f64) -
 /// classical and oracle segmenters; the CLI adds the UNet (whose crate this
 /// one does not depend on, so that experiments build without burn).
 pub trait SegmenterFactory {
-    fn make(
-        &self,
-        cfg: &SegmenterConfig,
-        seed: u64,
-    ) -> Result<Box<dyn Segmenter>, ExperimentError>;
+    fn make(&self, cfg: &SegmenterConfig, seed: u64)
+        -> Result<Box<dyn Segmenter>, ExperimentError>;
 }
 
 /// The classical and oracle segmenters.
@@ -253,9 +250,15 @@ pub fn run_with(
         };
         let first_sample = out.samples.len();
         let first_scan = out.scans.len();
-        let res = run_trial(cfg, segmenters, trial, seed, trial_len_s, &mut out, &mut |f| {
-            progress((trial as f64 + f) / n_trials as f64)
-        })?;
+        let res = run_trial(
+            cfg,
+            segmenters,
+            trial,
+            seed,
+            trial_len_s,
+            &mut out,
+            &mut |f| progress((trial as f64 + f) / n_trials as f64),
+        )?;
         // Errors of this trial.
         let samples = &out.samples[first_sample..];
         if let (Some(a), Some(b)) = (samples.first(), samples.last()) {

@@ -58,7 +58,10 @@ pub fn render_scene(spec: &TwinSpec, scene_seed: u64) -> Result<Scene, Experimen
     let mut t = 0.05;
     loop {
         twin.advance_to(t);
-        if twin.poll_scan(t, &mut scan).map_err(|e| rt(e.to_string()))? {
+        if twin
+            .poll_scan(t, &mut scan)
+            .map_err(|e| rt(e.to_string()))?
+        {
             break;
         }
         t += 0.05;

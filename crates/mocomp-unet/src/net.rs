@@ -193,7 +193,12 @@ impl ConvUnit {
 fn conv2d(inc: usize, outc: usize, k: usize, s: usize, d: &Device) -> Conv2d {
     Conv2dConfig::new([inc, outc], [k, k])
         .with_stride([s, s])
-        .with_padding(PaddingConfig2d::Explicit((k - 1) / 2, (k - 1) / 2, (k - 1) / 2, (k - 1) / 2))
+        .with_padding(PaddingConfig2d::Explicit(
+            (k - 1) / 2,
+            (k - 1) / 2,
+            (k - 1) / 2,
+            (k - 1) / 2,
+        ))
         .with_bias(true)
         .init(d)
 }

@@ -44,10 +44,13 @@ impl InferenceMode {
     };
 }
 
-/// Where the net's input window sits in the B-scan.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+/// Where the net's input window sits in the B-scan. In real-time mode the
+/// band follows the retina column by column ("flattening", as OCT layer
+/// analysis does), so a tilted or curved retina still fits in few rows.
+#[derive(Debug, Clone, PartialEq, Eq)]
 pub struct Window {
-    pub row0: usize,
+    /// First B-scan row of each input column.
+    pub row0: Vec<usize>,
     pub rows: usize,
     /// Net input width (padded) and the A-scan of each input column.
     pub cols: usize,
@@ -107,7 +110,7 @@ impl UnetSegmenter {
             InferenceMode::Full => {
                 let cols = a_scans.div_ceil(m) * m;
                 Window {
-                    row0: 0,
+                    row0: vec![0; cols],
                     rows: rows.div_ceil(m) * m,
                     cols,
                     col_offset: (cols - a_scans) / 2,
@@ -180,9 +183,10 @@ impl UnetSegmenter {
                 let j = w.col_offset + col / w.decimate;
                 let dst = lab.a_scan_mut(col);
                 dst.fill(0);
-                let r_end = (w.row0 + h).min(rows);
-                for r in w.row0..r_end {
-                    let p = (r - w.row0) * wc + j;
+                let r0 = w.row0[j];
+                let r_end = (r0 + h).min(rows);
+                for (r, d) in dst.iter_mut().enumerate().take(r_end).skip(r0) {
+                    let p = (r - r0) * wc + j;
                     let mut best = 0usize;
                     let mut bv = lg[p];
                     for c in 1..k {
@@ -192,19 +196,20 @@ impl UnetSegmenter {
                             best = c;
                         }
                     }
-                    dst[r] = best.min(255) as u8;
+                    *d = best.min(255) as u8;
                 }
             }
         }
         self.input = Vec::new();
-        self.last_window = Some(w);
+        self.last_window = Some(w.clone());
         Ok(w)
     }
 }
 
-/// The real-time window for these B-scans: `band_rows` rows starting
-/// `rows_above` above the detected retina top, every `decimate`-th A-scan,
-/// the width padded to a multiple of `multiple`.
+/// The real-time window for these B-scans: per input column, `band_rows`
+/// rows starting `rows_above` above the retina's top surface there (the
+/// 70th percentile over +-15 sampled A-scans of each column's first bright
+/// row, so the needle above the retina does not pull it up); every `decimate`-th A-scan; width padded to a multiple of `multiple`.
 pub fn realtime_window(
     bscans: &[BScan],
     band_rows: usize,
@@ -215,18 +220,153 @@ pub fn realtime_window(
     let (a_scans, rows) = (bscans[0].a_scans(), bscans[0].rows());
     let used = a_scans.div_ceil(decimate);
     let cols = used.div_ceil(multiple) * multiple;
-    let top = retina_top_row(bscans, decimate);
+    let col_offset = (cols - used) / 2;
     let band = band_rows.min(rows.div_ceil(multiple) * multiple);
-    let row0 = top
-        .saturating_sub(rows_above)
-        .min(rows.saturating_sub(band));
+    let max0 = rows.saturating_sub(band);
+    let tops = surface_tops(bscans, decimate, used);
+    let fit = retina_fit(&tops, rows);
+    let mut row0 = vec![0usize; cols];
+    for jj in 0..used {
+        let top = fit(jj as f64).round().clamp(0.0, rows as f64) as usize;
+        row0[col_offset + jj] = top.saturating_sub(rows_above).min(max0);
+    }
+    // Padding columns take their neighbour's band.
+    for j in 0..col_offset {
+        row0[j] = row0[col_offset];
+    }
+    for j in col_offset + used..cols {
+        row0[j] = row0[col_offset + used - 1];
+    }
     Window {
         row0,
         rows: band,
         cols,
-        col_offset: (cols - used) / 2,
+        col_offset,
         decimate,
     }
+}
+
+/// A robust quadratic fit of the retina's top surface over the sampled
+/// A-scans: start level at the 70th percentile of the tops (the needle,
+/// always above the retina, pulls a mean up), then four rounds of
+/// least squares keeping points from 25 rows above to 60 rows below the
+/// current fit. The eye's curvature (~50 rows over 4 mm) and tilt fit a
+/// quadratic; the needle's points fall out as too high.
+fn retina_fit(tops: &[Option<usize>], rows: usize) -> impl Fn(f64) -> f64 {
+    let pts: Vec<(f64, f64)> = tops
+        .iter()
+        .enumerate()
+        .filter_map(|(j, t)| t.map(|t| (j as f64, t as f64)))
+        .collect();
+    let mut coef = [rows as f64 / 3.0, 0.0, 0.0];
+    if !pts.is_empty() {
+        let mut ys: Vec<f64> = pts.iter().map(|p| p.1).collect();
+        ys.sort_by(|a, b| a.total_cmp(b));
+        coef = [ys[(ys.len() * 7) / 10], 0.0, 0.0];
+    }
+    let n = tops.len().max(1) as f64;
+    let eval = move |c: &[f64; 3], j: f64| {
+        let x = j / n - 0.5;
+        c[0] + c[1] * x + c[2] * x * x
+    };
+    for _ in 0..4 {
+        // Normal equations of y = a + b x + c x^2 on the kept points.
+        let mut m = [[0f64; 4]; 3];
+        let mut kept = 0;
+        for &(j, y) in &pts {
+            let r = y - eval(&coef, j);
+            if !(-25.0..=60.0).contains(&r) {
+                continue;
+            }
+            kept += 1;
+            let x = j / n - 0.5;
+            let f = [1.0, x, x * x];
+            for a in 0..3 {
+                for b in 0..3 {
+                    m[a][b] += f[a] * f[b];
+                }
+                m[a][3] += f[a] * y;
+            }
+        }
+        if kept < 8 {
+            break;
+        }
+        if let Some(c) = solve3(m) {
+            coef = c;
+        }
+    }
+    move |j: f64| eval(&coef, j)
+}
+
+/// Solves a 3x3 system given as an augmented matrix (Gauss-Jordan with
+/// partial pivoting); `None` if singular.
+fn solve3(mut m: [[f64; 4]; 3]) -> Option<[f64; 3]> {
+    for col in 0..3 {
+        let p = (col..3).max_by(|&a, &b| m[a][col].abs().total_cmp(&m[b][col].abs()))?;
+        if m[p][col].abs() < 1e-12 {
+            return None;
+        }
+        m.swap(col, p);
+        for r in 0..3 {
+            if r != col {
+                let f = m[r][col] / m[col][col];
+                for k in col..4 {
+                    m[r][k] -= f * m[col][k];
+                }
+            }
+        }
+    }
+    Some([m[0][3] / m[0][0], m[1][3] / m[1][1], m[2][3] / m[2][2]])
+}
+
+/// Each sampled A-scan's first row where the mean of 6 rows exceeds
+/// the halfway level between the image's median (mostly vitreous) and its
+/// 97th percentile (tissue), over the B5-scan's B-scans (the topmost); or
+/// `None` (shadowed or empty A-scans).
+fn surface_tops(bscans: &[BScan], decimate: usize, used: usize) -> Vec<Option<usize>> {
+    const RUN: usize = 6;
+    let a_scans = bscans[0].a_scans();
+    let mut hist = [0u32; 256];
+    for b in bscans {
+        for c in (0..a_scans).step_by(decimate.max(1)) {
+            for &v in b.a_scan(c).iter().step_by(4) {
+                hist[v as usize] += 1;
+            }
+        }
+    }
+    let total: u32 = hist.iter().sum();
+    let pct = |p: f64| {
+        let want = (total as f64 * p) as u32;
+        let mut acc = 0;
+        for (v, &n) in hist.iter().enumerate() {
+            acc += n;
+            if acc > want {
+                return v as u32;
+            }
+        }
+        255
+    };
+    let (lo, hi) = (pct(0.5), pct(0.97));
+    let thr_sum = (lo + (hi.saturating_sub(lo)) / 2) * RUN as u32;
+    (0..used)
+        .map(|jj| {
+            let c = (jj * decimate + decimate / 2).min(a_scans - 1);
+            bscans
+                .iter()
+                .filter_map(|b| {
+                    let a = b.a_scan(c);
+                    let mut sum: u32 = a.iter().take(RUN).map(|&v| v as u32).sum();
+                    for r in 0..a.len().saturating_sub(RUN) {
+                        if sum > thr_sum {
+                            return Some(r);
+                        }
+                        sum = sum + a[r + RUN] as u32 - a[r] as u32;
+                    }
+                    None
+                })
+                .min()
+        })
+        .collect()
 }
 
 /// Copies the window of `img` into `plane` (`w.rows x w.cols`, row-major,
@@ -239,8 +379,9 @@ pub fn fill_window(img: &BScan, w: &Window, plane: &mut [f32]) {
             continue;
         };
         let a = img.a_scan(col);
-        let r_end = (w.row0 + w.rows).min(rows);
-        for (r, &v) in a[w.row0.min(r_end)..r_end].iter().enumerate() {
+        let r0 = w.row0[j];
+        let r_end = (r0 + w.rows).min(rows);
+        for (r, &v) in a[r0.min(r_end)..r_end].iter().enumerate() {
             plane[r * w.cols + j] = v as f32;
         }
     }
@@ -254,59 +395,6 @@ pub fn source_col(w: &Window, j: usize, a_scans: usize) -> Option<usize> {
         return None;
     }
     Some(col.min(a_scans - 1))
-}
-
-/// The first row where most sampled A-scans are brighter than the image's
-/// mean + 0.5 sd: the top of the retina. Bright needle rows cover few
-/// A-scans, so they do not trigger it.
-fn retina_top_row(bscans: &[BScan], decimate: usize) -> usize {
-    let rows = bscans[0].rows();
-    let a_scans = bscans[0].a_scans();
-    let step = decimate.max(1);
-    let (mut s, mut s2, mut n) = (0f64, 0f64, 0f64);
-    for b in bscans {
-        for c in (0..a_scans).step_by(step) {
-            for &v in b.a_scan(c).iter().step_by(4) {
-                let v = v as f64;
-                s += v;
-                s2 += v * v;
-                n += 1.0;
-            }
-        }
-    }
-    if n == 0.0 {
-        return 0;
-    }
-    let mean = s / n;
-    let sd = (s2 / n - mean * mean).max(0.0).sqrt();
-    let thr = (mean + 0.5 * sd) as u8;
-    let mut count = vec![0u32; rows];
-    let mut cols = 0u32;
-    for b in bscans {
-        for c in (0..a_scans).step_by(step) {
-            cols += 1;
-            for (r, &v) in b.a_scan(c).iter().enumerate() {
-                if v > thr {
-                    count[r] += 1;
-                }
-            }
-        }
-    }
-    // Smooth over 5 rows; the first row above half the A-scans.
-    let half = cols as f32 * 0.5;
-    let mut best = (0usize, 0f32);
-    for r in 0..rows {
-        let lo = r.saturating_sub(2);
-        let hi = (r + 3).min(rows);
-        let m = count[lo..hi].iter().sum::<u32>() as f32 / (hi - lo) as f32;
-        if m > half {
-            return r;
-        }
-        if m > best.1 {
-            best = (r, m);
-        }
-    }
-    best.0
 }
 
 impl Segmenter for UnetSegmenter {

@@ -15,7 +15,9 @@ use burn::tensor::{Device, Tensor, TensorData};
 use serde::{Deserialize, Serialize};
 
 use crate::weights::{for_each_param, ParamRef};
-use crate::{read_state_dict, safetensors_bytes, RawTensor, StateDict, Unet, UnetConfig, UnetError};
+use crate::{
+    read_state_dict, safetensors_bytes, RawTensor, StateDict, Unet, UnetConfig, UnetError,
+};
 
 /// A batch of single-channel images and their label maps, row-major.
 #[derive(Debug, Clone, PartialEq)]
@@ -42,7 +44,7 @@ impl Batch {
                 self.y.len()
             )));
         }
-        if self.rows % multiple != 0 || self.cols % multiple != 0 {
+        if !self.rows.is_multiple_of(multiple) || !self.cols.is_multiple_of(multiple) {
             return Err(UnetError::Train(format!(
                 "batch images are {} x {}; both must be multiples of {multiple}",
                 self.rows, self.cols
@@ -118,6 +120,9 @@ pub struct EpochReport {
     #[serde(with = "nan_null")]
     pub val_surface_p95_rows: [f64; 3],
 }
+
+/// Validation loss, Dice, surface median and p95 (needle, ILM, RPE).
+pub type ValFigures = (f64, [f64; 3], [f64; 3], [f64; 3]);
 
 /// JSON has no NaN: undefined figures are written as null and read back.
 mod nan_null {
@@ -206,7 +211,9 @@ pub fn init_weights(shapes: &StateDict, seed: u64) -> StateDict {
 }
 
 fn prefixed(sd: &StateDict, p: &str) -> StateDict {
-    sd.iter().map(|(k, t)| (format!("{p}{k}"), t.clone())).collect()
+    sd.iter()
+        .map(|(k, t)| (format!("{p}{k}"), t.clone()))
+        .collect()
 }
 
 fn unprefixed(sd: &StateDict, p: &str) -> StateDict {
@@ -222,7 +229,10 @@ impl Trainer {
         let plain = crate::cpu();
         let weights = match init {
             Some(sd) => Unet::from_state_dict(&config.architecture, &sd, &plain)?.to_state_dict(),
-            None => init_weights(&Unet::new(&config.architecture, &plain)?.to_state_dict(), config.seed),
+            None => init_weights(
+                &Unet::new(&config.architecture, &plain)?.to_state_dict(),
+                config.seed,
+            ),
         };
         Ok(Self {
             m: zeros_like(&weights),
@@ -244,7 +254,10 @@ impl Trainer {
 
     /// Files of a checkpoint in `dir`.
     fn files(dir: &Path) -> (PathBuf, PathBuf) {
-        (dir.join("checkpoint.safetensors"), dir.join("checkpoint.json"))
+        (
+            dir.join("checkpoint.safetensors"),
+            dir.join("checkpoint.json"),
+        )
     }
 
     /// Writes weights, best weights, Adam moments and state (each file
@@ -378,8 +391,16 @@ impl Trainer {
                 .get(key)
                 .ok_or_else(|| UnetError::Train(format!("no gradient for `{key}`")))?;
             let (m, v) = (
-                &mut self.m.get_mut(key).ok_or_else(|| UnetError::Train(key.clone()))?.data,
-                &mut self.v.get_mut(key).ok_or_else(|| UnetError::Train(key.clone()))?.data,
+                &mut self
+                    .m
+                    .get_mut(key)
+                    .ok_or_else(|| UnetError::Train(key.clone()))?
+                    .data,
+                &mut self
+                    .v
+                    .get_mut(key)
+                    .ok_or_else(|| UnetError::Train(key.clone()))?
+                    .data,
             );
             for i in 0..w.data.len() {
                 let gi = g[i] as f64;
@@ -395,7 +416,7 @@ impl Trainer {
     }
 
     /// Loss and figures on the validation batches with the current weights.
-    pub fn validate(&self, val: &[Batch]) -> Result<(f64, [f64; 3], [f64; 3], [f64; 3]), UnetError> {
+    pub fn validate(&self, val: &[Batch]) -> Result<ValFigures, UnetError> {
         let device = crate::cpu();
         let net = self.net(&device)?;
         let k = self.state.config.architecture.out_channels;
@@ -595,9 +616,14 @@ mod tests {
         full.train(&mut Bands, None, &mut |_, _, _| {}, &mut |_| {})
             .unwrap();
         let mut again = Trainer::new(tiny(), None).unwrap();
-        again.train(&mut Bands, None, &mut |_, _, _| {}, &mut |_| {})
+        again
+            .train(&mut Bands, None, &mut |_, _, _| {}, &mut |_| {})
             .unwrap();
-        assert_eq!(again.weights(), full.weights(), "training is not deterministic");
+        assert_eq!(
+            again.weights(),
+            full.weights(),
+            "training is not deterministic"
+        );
         // Interrupted after two epochs, then resumed from the checkpoint.
         let mut cfg = tiny();
         cfg.epochs = 2;

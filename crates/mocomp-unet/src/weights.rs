@@ -32,7 +32,10 @@ pub fn read_state_dict(path: &Path) -> Result<StateDict, UnetError> {
     };
     let bytes = std::fs::read(path).map_err(|e| file(e.to_string()))?;
     if bytes.len() < 8 {
-        return Err(file(format!("only {} bytes: not a weights file", bytes.len())));
+        return Err(file(format!(
+            "only {} bytes: not a weights file",
+            bytes.len()
+        )));
     }
     if bytes.starts_with(b"PK") || bytes[0] == 0x80 {
         read_pth(path).map_err(file)
@@ -263,7 +266,10 @@ impl Unet {
                     (t.shape().to_vec(), t.into_data())
                 }
             };
-            let data = data.convert::<f32>().try_into_vec::<f32>().unwrap_or_default();
+            let data = data
+                .convert::<f32>()
+                .try_into_vec::<f32>()
+                .unwrap_or_default();
             out.insert(key, RawTensor { shape, data });
         });
         out

@@ -30,14 +30,20 @@ fn a_shape_mismatch_names_the_tensor() {
         m.contains("`model.1.submodule.1.submodule.1.submodule.1.submodule.2.conv.weight`"),
         "{m}"
     );
-    assert!(m.contains("[768, 128, 3, 3]") && m.contains("[1280, 128, 3, 3]"), "{m}");
+    assert!(
+        m.contains("[768, 128, 3, 3]") && m.contains("[1280, 128, 3, 3]"),
+        "{m}"
+    );
 }
 
 #[test]
 fn the_wrong_architecture_names_a_missing_key() {
     let sd = read_state_dict(&fixture("table1.safetensors")).unwrap();
     let e = Unet::from_state_dict(&UnetConfig::authors(), &sd, &mocomp_unet::cpu()).unwrap_err();
-    assert!(matches!(e, UnetError::MissingKey(ref k) if k == "model.0.conv.unit0.conv.weight"), "{e}");
+    assert!(
+        matches!(e, UnetError::MissingKey(ref k) if k == "model.0.conv.unit0.conv.weight"),
+        "{e}"
+    );
 }
 
 #[test]
@@ -51,7 +57,10 @@ fn an_unknown_key_is_rejected() {
         },
     );
     let e = Unet::from_state_dict(&UnetConfig::table1(), &sd, &mocomp_unet::cpu()).unwrap_err();
-    assert!(e.to_string().contains("unknown key `model.9.extra.weight`"), "{e}");
+    assert!(
+        e.to_string().contains("unknown key `model.9.extra.weight`"),
+        "{e}"
+    );
 }
 
 #[test]
@@ -77,7 +86,9 @@ fn truncated_and_garbage_files_name_the_file() {
     let e = read_state_dict(&p).unwrap_err().to_string();
     assert!(e.contains("garbage.safetensors"), "{e}");
     let _ = std::fs::remove_file(&p);
-    let e = read_state_dict(&tmp("missing.pth")).unwrap_err().to_string();
+    let e = read_state_dict(&tmp("missing.pth"))
+        .unwrap_err()
+        .to_string();
     assert!(e.contains("missing.pth"), "{e}");
 }
 

@@ -35,7 +35,11 @@ fn max_abs_diff(cfg: &UnetConfig, weights: &str, io: &str) -> (f32, usize) {
 
 #[test]
 fn table1_net_matches_monai() {
-    let (d, n) = max_abs_diff(&UnetConfig::table1(), "table1.safetensors", "table1_io.safetensors");
+    let (d, n) = max_abs_diff(
+        &UnetConfig::table1(),
+        "table1.safetensors",
+        "table1_io.safetensors",
+    );
     println!("Table I net: {n} parameters, max |rust - monai| = {d:e}");
     assert_eq!(n, 2_652_158);
     assert!(d <= 1e-4, "max abs difference {d}");
