@@ -200,8 +200,9 @@ pub fn load_supervisely(root: &Path) -> Result<Vec<(BScan, LabelMap)>> {
 
 /// Training crops from a pool of labelled B-scans, shaped like the
 /// real-time inference window: `rows` full-resolution rows around the
-/// retina and `cols` columns at a lateral decimation drawn per crop
-/// (8 as in the loop, or 4, 2, 1 so the net also sees finer sampling),
+/// retina and `cols` columns at a lateral decimation drawn per crop (the
+/// loop's in half the crops, else 8, 4, 2 or 1 so the net also sees finer
+/// sampling),
 /// with intensity gain/offset jitter. Batches are pure functions of
 /// (seed, epoch, step).
 pub struct PoolData {
@@ -211,6 +212,8 @@ pub struct PoolData {
     pub rows: usize,
     pub cols: usize,
     pub rows_above: usize,
+    /// The loop's lateral decimation (half the crops use it).
+    pub decimate: usize,
     pub seed: u64,
     pub desc: String,
 }
@@ -244,10 +247,12 @@ impl TrainData for PoolData {
             let a_scans = img.a_scans();
             let u = rng.uniform();
             let d = if u < 0.5 {
+                self.decimate
+            } else if u < 0.65 {
                 8
-            } else if u < 0.7 {
+            } else if u < 0.8 {
                 4
-            } else if u < 0.85 {
+            } else if u < 0.9 {
                 2
             } else {
                 1
@@ -265,16 +270,22 @@ impl TrainData for PoolData {
             } else {
                 (img.clone(), lab.clone())
             };
-            // The band as the loop places it (at decimation 8), followed
-            // column by column, jittered by +-64 rows.
-            let base = realtime_window(std::slice::from_ref(&img), h, self.rows_above, 8, 32);
+            // The band as the loop places it, followed column by column,
+            // jittered by +-64 rows.
+            let base = realtime_window(
+                std::slice::from_ref(&img),
+                h,
+                self.rows_above,
+                self.decimate,
+                32,
+            );
             let jit = rng.range(-64.0, 64.0).round() as isize;
             let max0 = img.rows().saturating_sub(h) as isize;
             let col_offset = if used <= wc { (wc - used) / 2 } else { 0 };
             let row0 = (0..wc)
                 .map(|j| {
                     let src = (j.saturating_sub(col_offset) * d + d / 2).min(a_scans - 1);
-                    let jj = (base.col_offset + src / 8).min(base.cols - 1);
+                    let jj = (base.col_offset + src / self.decimate).min(base.cols - 1);
                     (base.row0[jj] as isize + jit).clamp(0, max0) as usize
                 })
                 .collect();
@@ -284,6 +295,7 @@ impl TrainData for PoolData {
                 cols: wc,
                 col_offset,
                 decimate: d,
+                col0: 0,
             };
             let plane = h * wc;
             let (xs, ys) = (
@@ -307,14 +319,20 @@ impl TrainData for PoolData {
     }
 
     fn validation(&mut self) -> Result<Vec<Batch>, UnetError> {
-        // The loop's own window: decimation 8, band placed by the detector.
+        // The loop's own window, band placed by the detector.
         let (h, wc) = (self.rows, self.cols);
         let mut out = Vec::new();
         for chunk in self.val.chunks(5) {
             let mut x = vec![0f32; chunk.len() * h * wc];
             let mut y = vec![0u8; chunk.len() * h * wc];
             for (b, (img, lab)) in chunk.iter().enumerate() {
-                let w = realtime_window(std::slice::from_ref(img), h, self.rows_above, 8, 32);
+                let w = realtime_window(
+                    std::slice::from_ref(img),
+                    h,
+                    self.rows_above,
+                    self.decimate,
+                    32,
+                );
                 let plane = h * wc;
                 if w.cols != wc {
                     return Err(UnetError::Train(format!(

@@ -97,6 +97,10 @@ fn print_eval(cfg: &SegmenterConfig, e: &SegmenterEval, seed: u64) {
         e.tip_rows.median, e.tip_rows.p95, e.tip_rows.max, e.tip_missing
     );
     println!(
+        "  median ILM of each B5-scan (the paper's retina depth): error median {:.2} rows, p95 {:.2}, max {:.2}; {} of {} scans off by > 3 rows",
+        e.median_ilm_rows.median, e.median_ilm_rows.p95, e.median_ilm_rows.max, e.wrong_scans, e.scenes
+    );
+    println!(
         "  Dice: needle {:.3}, ILM {:.3}, RPE {:.3}; {:.1} ms per B5-scan",
         e.dice[0], e.dice[1], e.dice[2], e.ms_per_scan
     );

@@ -45,6 +45,7 @@ pub(crate) enum SegArg {
 pub(crate) enum UnetModeArg {
     Realtime,
     Full,
+    Band,
 }
 
 /// Segmenter choice shared by every command that segments.
@@ -62,7 +63,8 @@ pub(crate) struct SegOpts {
     /// UNet architecture (table1, authors; default: from the model card).
     #[arg(long)]
     pub arch: Option<String>,
-    /// UNet input: a real-time band crop or the full B-scan.
+    /// UNet input: real-time band (every 11th A-scan), the full B-scan, or
+    /// the band at full lateral resolution.
     #[arg(long, value_enum)]
     pub unet_mode: Option<UnetModeArg>,
 }
@@ -101,6 +103,51 @@ impl Overrides {
         apply_segmenter(&mut cfg, &self.seg)?;
         Ok(cfg)
     }
+}
+
+/// `mocomp train` arguments.
+#[derive(Args, Debug)]
+pub(crate) struct TrainArgs {
+    /// Architecture (table1, authors).
+    #[arg(long, default_value = "table1")]
+    pub arch: String,
+    /// Dataset folder in the authors' layout (<session>/img/X.jpg with
+    /// <session>/ann/X.jpg.json); default: randomised twin scenes.
+    #[arg(long)]
+    pub data: Option<PathBuf>,
+    /// Twin training scenes (5 B-scans each).
+    #[arg(long, default_value_t = 200)]
+    pub scenes: usize,
+    /// Twin validation scenes.
+    #[arg(long, default_value_t = 8)]
+    pub val_scenes: usize,
+    #[arg(long, default_value_t = 12)]
+    pub epochs: usize,
+    /// Steps per epoch.
+    #[arg(long, default_value_t = 300)]
+    pub steps: usize,
+    #[arg(long, default_value_t = 4)]
+    pub batch: usize,
+    /// Adam learning rate.
+    #[arg(long, default_value_t = 1e-3)]
+    pub lr: f64,
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+    /// Early stopping: epochs without a better validation loss.
+    #[arg(long, default_value_t = 3)]
+    pub patience: usize,
+    /// Start from these weights (fine-tuning).
+    #[arg(long)]
+    pub init: Option<PathBuf>,
+    /// Checkpoint folder (written after every epoch).
+    #[arg(long, default_value = "out/train-checkpoint")]
+    pub checkpoint: PathBuf,
+    /// Resume from the checkpoint folder.
+    #[arg(long)]
+    pub resume: bool,
+    /// Output weights (the model card goes next to it as .json).
+    #[arg(long, default_value = "out/unet.safetensors")]
+    pub out: PathBuf,
 }
 
 #[derive(Subcommand)]
@@ -179,48 +226,7 @@ enum Cmd {
     },
     /// Train a MONAI UNet (on twin scenes by default, or on labelled scans
     /// in the authors' layout) and write safetensors + a model card.
-    Train {
-        /// Architecture (table1, authors).
-        #[arg(long, default_value = "table1")]
-        arch: String,
-        /// Dataset folder in the authors' layout (<session>/img/X.jpg with
-        /// <session>/ann/X.jpg.json); default: randomised twin scenes.
-        #[arg(long)]
-        data: Option<PathBuf>,
-        /// Twin training scenes (5 B-scans each).
-        #[arg(long, default_value_t = 200)]
-        scenes: usize,
-        /// Twin validation scenes.
-        #[arg(long, default_value_t = 8)]
-        val_scenes: usize,
-        #[arg(long, default_value_t = 12)]
-        epochs: usize,
-        /// Steps per epoch.
-        #[arg(long, default_value_t = 200)]
-        steps: usize,
-        #[arg(long, default_value_t = 4)]
-        batch: usize,
-        /// Adam learning rate.
-        #[arg(long, default_value_t = 1e-3)]
-        lr: f64,
-        #[arg(long, default_value_t = 1)]
-        seed: u64,
-        /// Early stopping: epochs without a better validation loss.
-        #[arg(long, default_value_t = 3)]
-        patience: usize,
-        /// Start from these weights (fine-tuning).
-        #[arg(long)]
-        init: Option<PathBuf>,
-        /// Checkpoint folder (written after every epoch).
-        #[arg(long, default_value = "out/train-checkpoint")]
-        checkpoint: PathBuf,
-        /// Resume from the checkpoint folder.
-        #[arg(long)]
-        resume: bool,
-        /// Output weights (the model card goes next to it as .json).
-        #[arg(long, default_value = "out/unet.safetensors")]
-        out: PathBuf,
-    },
+    Train(TrainArgs),
     /// Segment held-out twin scenes and print per-class surface errors
     /// (median, p95 row error per A-scan), needle-tip error and Dice.
     EvalSegmenter {
@@ -333,48 +339,14 @@ fn dispatch(cli: Cli) -> Result<()> {
             let mut s = segmenters().make(&cfg, 0).map_err(user)?;
             segment::run(&inputs, s.as_mut(), any_size, &out)
         }
-        Cmd::Train {
-            arch,
-            data,
-            scenes,
-            val_scenes,
-            epochs,
-            steps,
-            batch,
-            lr,
-            seed,
-            patience,
-            init,
-            checkpoint,
-            resume,
-            out,
-        } => {
+        Cmd::Train(args) => {
             #[cfg(feature = "unet")]
             {
-                train::run(&train::TrainArgs {
-                    arch,
-                    data,
-                    scenes,
-                    val_scenes,
-                    epochs,
-                    steps,
-                    batch,
-                    lr,
-                    seed,
-                    patience,
-                    init,
-                    checkpoint,
-                    resume,
-                    out,
-                    command: train::command_line(),
-                })
+                train::run(&args, &train::command_line())
             }
             #[cfg(not(feature = "unet"))]
             {
-                let _ = (
-                    arch, data, scenes, val_scenes, epochs, steps, batch, lr, seed,
-                );
-                let _ = (patience, init, checkpoint, resume, out);
+                let _ = args;
                 Err(user("this mocomp was built without the `unet` feature; rebuild with `--features unet`"))
             }
         }
@@ -445,6 +417,7 @@ pub(crate) fn segmenter_config(
                 *mode = match m {
                     UnetModeArg::Realtime => UnetMode::Realtime,
                     UnetModeArg::Full => UnetMode::Full,
+                    UnetModeArg::Band => UnetMode::Band,
                 };
             }
         }

@@ -5,33 +5,14 @@
 use anyhow::{Context, Result};
 use mocomp_experiment::scenes::{render_scene, TRAIN_SEED_BASE};
 use mocomp_twin::TwinSpec;
-use mocomp_unet::{ModelCard, TrainConfig, Trainer, UnetConfig};
-use std::path::PathBuf;
+use mocomp_unet::{InferenceMode, ModelCard, TrainConfig, Trainer, UnetConfig};
 
 use crate::dataset::{load_supervisely, PoolData};
-use crate::user;
+use crate::{user, TrainArgs};
 
 /// Where the validation scenes of twin training start (apart from both the
 /// training scenes and `eval-segmenter`'s held-out scenes).
 const VAL_SEED_OFFSET: u64 = 500_000;
-
-pub struct TrainArgs {
-    pub arch: String,
-    pub data: Option<PathBuf>,
-    pub scenes: usize,
-    pub val_scenes: usize,
-    pub epochs: usize,
-    pub steps: usize,
-    pub batch: usize,
-    pub lr: f64,
-    pub seed: u64,
-    pub patience: usize,
-    pub init: Option<PathBuf>,
-    pub checkpoint: PathBuf,
-    pub resume: bool,
-    pub out: PathBuf,
-    pub command: String,
-}
 
 fn twin_pool(
     first: u64,
@@ -52,7 +33,7 @@ fn twin_pool(
     Ok(out)
 }
 
-pub fn run(a: &TrainArgs) -> Result<()> {
+pub fn run(a: &TrainArgs, command: &str) -> Result<()> {
     let arch = UnetConfig::preset(&a.arch).map_err(user)?;
     if a.batch == 0 || a.scenes == 0 || a.val_scenes == 0 {
         return Err(user(
@@ -78,8 +59,9 @@ pub fn run(a: &TrainArgs) -> Result<()> {
             let desc = format!(
                 "digital twin: {} randomised scenes x 5 B-scans (seeds {}..), validation {} scenes (seeds {}..); \
                  anatomy, depth, tilt, thickness, vessels and shadows, intensity, contrast, speckle, attenuation, \
-                 roll-off, needle angle/column/height drawn per scene; crops of 288 rows x 128 columns at lateral \
-                 decimation 8 (p 0.5), 4, 2, 1, +-64 rows band jitter, gain 0.8-1.2, offset +-15",
+                 roll-off, needle angle/column/height drawn per scene; crops shaped like the real-time window \
+                 (352 rows x 96 columns) at lateral decimation 11 (p 0.5), 8, 4, 2, 1, +-64 rows band jitter, \
+                 gain 0.8-1.2, offset +-15",
                 a.scenes,
                 TRAIN_SEED_BASE,
                 a.val_scenes,
@@ -117,13 +99,23 @@ pub fn run(a: &TrainArgs) -> Result<()> {
         }
     };
     pb.finish_and_clear();
+    let InferenceMode::Realtime {
+        band_rows,
+        rows_above,
+        decimate,
+        ..
+    } = InferenceMode::REALTIME
+    else {
+        return Err(anyhow::anyhow!("the real-time mode has no band"));
+    };
     let mut data = PoolData {
         train,
         val,
         batch: a.batch,
-        rows: 288,
-        cols: 128,
-        rows_above: 96,
+        rows: band_rows,
+        cols: 1000usize.div_ceil(decimate).div_ceil(32) * 32,
+        rows_above,
+        decimate,
         seed: a.seed,
         desc,
     };
@@ -191,11 +183,11 @@ pub fn run(a: &TrainArgs) -> Result<()> {
         )
         .map_err(|e| anyhow::anyhow!("{e}"))?;
     pb.finish_and_clear();
-    write_model(&trainer, &data, a)?;
+    write_model(&trainer, &data, a, command)?;
     Ok(())
 }
 
-fn write_model(t: &Trainer, data: &PoolData, a: &TrainArgs) -> Result<()> {
+fn write_model(t: &Trainer, data: &PoolData, a: &TrainArgs, command: &str) -> Result<()> {
     use mocomp_unet::TrainData;
     let s = &t.state;
     if let Some(dir) = a.out.parent().filter(|p| !p.as_os_str().is_empty()) {
@@ -206,12 +198,12 @@ fn write_model(t: &Trainer, data: &PoolData, a: &TrainArgs) -> Result<()> {
     let card = ModelCard {
         architecture: s.config.architecture.clone(),
         input: "one B-scan as f32 raw 8-bit intensities (0..255, no normalisation); real-time window \
-                288 rows x 128 columns (every 8th A-scan); labels 0 background, 1 needle, 2 ILM (ILM to RPE), \
+                352 rows x 96 columns (every 11th A-scan); labels 0 background, 1 needle, 2 ILM (ILM to RPE), \
                 3 RPE (8-row band); MONAI key names"
             .into(),
         data: data.describe(),
         seed: s.config.seed,
-        command: a.command.clone(),
+        command: command.to_string(),
         training: serde_json::json!({
             "optimizer": "Adam (beta 0.9/0.999, eps 1e-8)",
             "loss": "cross-entropy + soft Dice (mean over the 4 classes)",

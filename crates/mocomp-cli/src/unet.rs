@@ -97,6 +97,12 @@ mod imp {
             let m = match mode {
                 UnetMode::Realtime => InferenceMode::REALTIME,
                 UnetMode::Full => InferenceMode::Full,
+                UnetMode::Band => InferenceMode::Realtime {
+                    band_rows: 352,
+                    rows_above: 160,
+                    decimate: 1,
+                    refine_tip: false,
+                },
             };
             Ok(Box::new(UnetSegmenter::new(net, ucfg, m).map_err(cfg_err)?))
         }

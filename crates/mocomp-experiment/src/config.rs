@@ -276,6 +276,9 @@ pub enum UnetMode {
     Realtime,
     /// The whole 1024 x 1000 B-scan, padded to 1024 x 1024.
     Full,
+    /// The real-time band at full lateral resolution (every A-scan): for
+    /// nets trained on full-width scans, such as the authors'.
+    Band,
 }
 
 /// Output sampling.

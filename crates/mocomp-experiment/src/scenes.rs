@@ -122,6 +122,12 @@ pub struct SegmenterEval {
     /// `tip_missing`.
     pub tip_rows: ErrorStats,
     pub tip_missing: usize,
+    /// Per scene: error of the B5-scan's median ILM row (the paper's
+    /// retina measure) against the truth's, over the A-scans where both
+    /// have an ILM, and how many scenes are off by more than 3 rows
+    /// (~10 um: a "wrongly segmented scan" for the paper's 1 um rule).
+    pub median_ilm_rows: ErrorStats,
+    pub wrong_scans: usize,
     /// Pixel Dice per class against the twin's label maps (needle, ILM,
     /// RPE). Only meaningful for nets trained on the same label convention.
     pub dice: [f64; 3],
@@ -148,6 +154,7 @@ pub fn evaluate_segmenter(
     let (mut ilm, mut rpe, mut tip) = (Vec::new(), Vec::new(), Vec::new());
     let (mut ilm_miss, mut ilm_tot, mut rpe_miss, mut rpe_tot) = (0usize, 0usize, 0usize, 0usize);
     let mut tip_missing = 0;
+    let mut med_err = Vec::new();
     let mut inter = [0u64; 3];
     let mut sums = [0u64; 3];
     let mut ms = 0.0;
@@ -179,6 +186,24 @@ pub fn evaluate_segmenter(
                     }
                 }
             }
+        }
+        // Medians over the A-scans where both have an ILM, so coverage
+        // (reported as `ilm_missing`) does not masquerade as depth error.
+        let (mut rp, mut rt): (Vec<i16>, Vec<i16>) = sp
+            .ilm
+            .iter()
+            .zip(st.ilm.iter())
+            .filter(|(a, b)| **a >= 0 && **b >= 0)
+            .map(|(a, b)| (*a, *b))
+            .unzip();
+        if rt.is_empty() {
+            if st.ilm.iter().any(|&x| x >= 0) {
+                med_err.push(f64::INFINITY);
+            }
+        } else {
+            rp.sort_unstable();
+            rt.sort_unstable();
+            med_err.push((rp[rp.len() / 2] as f64 - rt[rt.len() / 2] as f64).abs());
         }
         match SurfaceAnalyzer::new(&g, seed).analyze(&sp, 0, 0.0).tip {
             Some(t) => tip.push((t.z_um - scene.truth.tip_z_um).abs() / g.um_per_row),
@@ -214,6 +239,8 @@ pub fn evaluate_segmenter(
         rpe_missing: frac(rpe_miss, rpe_tot),
         tip_rows: ErrorStats::of(&mut tip),
         tip_missing,
+        wrong_scans: med_err.iter().filter(|&&e| e > 3.0).count(),
+        median_ilm_rows: ErrorStats::of(&mut med_err),
         dice,
         ms_per_scan: if n == 0 { 0.0 } else { ms / n as f64 },
     })

@@ -30,17 +30,24 @@ pub enum InferenceMode {
         rows_above: usize,
         /// Keep every `decimate`-th A-scan.
         decimate: usize,
+        /// Redraw the needle at every A-scan, following its line to where
+        /// the image says it ends (decimation blurs where the tip is).
+        refine_tip: bool,
     },
 }
 
 impl InferenceMode {
-    /// The default real-time mode: 288 rows (950 um) starting 96 rows
-    /// (317 um) above the retina, every 8th A-scan (32 um apart; the 42 G
-    /// needle is ~110 um wide, so it still spans 3 or more columns).
+    /// The default real-time mode: 352 rows (1.16 mm) starting 160 rows
+    /// (528 um) above the retina (the tasks start the tip up to 400 um
+    /// above the ILM, and RANSAC needs some shaft above the tip), every
+    /// 11th A-scan (44 um apart, 96 input columns; the 42 G needle is
+    /// ~110 um wide, so it still spans 2-3 columns, and the tip is redrawn at
+    /// every A-scan).
     pub const REALTIME: InferenceMode = InferenceMode::Realtime {
-        band_rows: 288,
-        rows_above: 96,
-        decimate: 8,
+        band_rows: 352,
+        rows_above: 160,
+        decimate: 11,
+        refine_tip: true,
     };
 }
 
@@ -56,6 +63,9 @@ pub struct Window {
     pub cols: usize,
     pub col_offset: usize,
     pub decimate: usize,
+    /// First source A-scan (input column `col_offset` reads A-scan
+    /// `col0 + decimate / 2`).
+    pub col0: usize,
 }
 
 /// The UNet segmenter.
@@ -77,6 +87,7 @@ impl UnetSegmenter {
             band_rows,
             decimate,
             rows_above,
+            ..
         } = mode
         {
             let m = cfg.size_multiple();
@@ -115,12 +126,14 @@ impl UnetSegmenter {
                     cols,
                     col_offset: (cols - a_scans) / 2,
                     decimate: 1,
+                    col0: 0,
                 }
             }
             InferenceMode::Realtime {
                 band_rows,
                 rows_above,
                 decimate,
+                ..
             } => realtime_window(bscans, band_rows, rows_above, decimate, m),
         }
     }
@@ -156,53 +169,174 @@ impl UnetSegmenter {
             }
         }
         let w = self.window(bscans);
-        let n = bscans.len();
-        let (h, wc) = (w.rows, w.cols);
-        self.input.clear();
-        self.input.resize(n * h * wc, 0.0);
-        for (b, img) in bscans.iter().enumerate() {
-            fill_window(img, &w, &mut self.input[b * h * wc..(b + 1) * h * wc]);
-        }
-        let x = Tensor::<4>::from_data(
-            TensorData::new(std::mem::take(&mut self.input), [n, 1, h, wc]),
-            &self.device,
-        );
-        let y = self.net.forward(x);
-        let k = self.cfg.out_channels;
-        self.logits = y
-            .into_data()
-            .try_into_vec::<f32>()
-            .map_err(|e| UnetError::Input(format!("reading logits: {e:?}")))?;
-        if self.logits.len() != n * k * h * wc {
-            return Err(UnetError::Input("logits have the wrong size".into()));
-        }
-        let plane = h * wc;
+        self.run_window(bscans, &w)?;
         for (b, lab) in out.iter_mut().enumerate() {
-            let lg = &self.logits[b * k * plane..(b + 1) * k * plane];
             for col in 0..a_scans {
-                let j = w.col_offset + col / w.decimate;
-                let dst = lab.a_scan_mut(col);
-                dst.fill(0);
-                let r0 = w.row0[j];
-                let r_end = (r0 + h).min(rows);
-                for (r, d) in dst.iter_mut().enumerate().take(r_end).skip(r0) {
-                    let p = (r - r0) * wc + j;
-                    let mut best = 0usize;
-                    let mut bv = lg[p];
-                    for c in 1..k {
-                        let v = lg[c * plane + p];
-                        if v > bv {
-                            bv = v;
-                            best = c;
-                        }
-                    }
-                    *d = best.min(255) as u8;
+                lab.a_scan_mut(col).fill(0);
+            }
+            self.write_labels(b, &w, lab);
+        }
+        if let InferenceMode::Realtime {
+            refine_tip: true,
+            decimate,
+            ..
+        } = self.mode
+        {
+            if decimate > 1 {
+                for (img, lab) in bscans.iter().zip(out.iter_mut()) {
+                    self.refine_needle(img, &w, lab);
                 }
             }
         }
         self.input = Vec::new();
         self.last_window = Some(w.clone());
         Ok(w)
+    }
+
+    /// Runs the net on `w` of every B-scan; logits land in `self.logits`.
+    fn run_window(&mut self, bscans: &[BScan], w: &Window) -> Result<(), UnetError> {
+        let n = bscans.len();
+        let (h, wc) = (w.rows, w.cols);
+        self.input.clear();
+        self.input.resize(n * h * wc, 0.0);
+        for (b, img) in bscans.iter().enumerate() {
+            fill_window(img, w, &mut self.input[b * h * wc..(b + 1) * h * wc]);
+        }
+        let x = Tensor::<4>::from_data(
+            TensorData::new(std::mem::take(&mut self.input), [n, 1, h, wc]),
+            &self.device,
+        );
+        let y = self.net.forward(x);
+        self.logits = y
+            .into_data()
+            .try_into_vec::<f32>()
+            .map_err(|e| UnetError::Input(format!("reading logits: {e:?}")))?;
+        if self.logits.len() != n * self.cfg.out_channels * h * wc {
+            return Err(UnetError::Input("logits have the wrong size".into()));
+        }
+        Ok(())
+    }
+
+    /// Writes the argmax of B-scan `b`'s logits for window `w` into `lab`
+    /// (each input column to the A-scans it stands for; only the rows of
+    /// the window are touched).
+    fn write_labels(&self, b: usize, w: &Window, lab: &mut LabelMap) {
+        let k = self.cfg.out_channels;
+        let (h, wc) = (w.rows, w.cols);
+        let plane = h * wc;
+        let (a_scans, rows) = (lab.a_scans(), lab.rows());
+        let lg = &self.logits[b * k * plane..(b + 1) * k * plane];
+        let last = (w.col0 + (wc - w.col_offset) * w.decimate).min(a_scans);
+        for col in w.col0..last {
+            let j = w.col_offset + (col - w.col0) / w.decimate;
+            if j >= wc {
+                break;
+            }
+            let dst = lab.a_scan_mut(col);
+            let r0 = w.row0[j];
+            let r_end = (r0 + h).min(rows);
+            for (r, d) in dst.iter_mut().enumerate().take(r_end).skip(r0) {
+                let p = (r - r0) * wc + j;
+                let mut best = 0usize;
+                let mut bv = lg[p];
+                for c in 1..k {
+                    let v = lg[c * plane + p];
+                    if v > bv {
+                        bv = v;
+                        best = c;
+                    }
+                }
+                *d = best.min(255) as u8;
+            }
+        }
+    }
+
+    /// Redraws the needle at every A-scan from the decimated labels: the
+    /// top surface is interpolated linearly between sampled A-scans, and at
+    /// the tip end it is followed along the needle's line, A-scan by A-scan,
+    /// while the image stays as bright as the needle's labelled top (at
+    /// most 1.5 sampling steps): decimation alone leaves the tip up to one
+    /// step (8 A-scans, ~13 rows along a 31 degree needle) short.
+    fn refine_needle(&self, img: &BScan, w: &Window, lab: &mut LabelMap) {
+        const BAND: usize = 8;
+        let needle = mocomp_core::Label::Needle as u8;
+        let (a_scans, rows) = (lab.a_scans(), lab.rows());
+        let d = w.decimate;
+        let mut pts: Vec<(usize, usize)> = Vec::with_capacity(w.cols);
+        for j in 0..w.cols {
+            if let Some(c) = source_col(w, j, a_scans) {
+                if let Some(r) = lab.top_row(c, mocomp_core::Label::Needle) {
+                    pts.push((c, r));
+                }
+            }
+        }
+        if pts.is_empty() {
+            return;
+        }
+        for c in 0..a_scans {
+            for v in lab.a_scan_mut(c).iter_mut().filter(|v| **v == needle) {
+                *v = 0;
+            }
+        }
+        let draw = |lab: &mut LabelMap, c: usize, r: usize| {
+            let a = lab.a_scan_mut(c);
+            let end = (r + BAND).min(rows);
+            a[r.min(end)..end].fill(needle);
+        };
+        for (i, &(c, r)) in pts.iter().enumerate() {
+            draw(lab, c, r);
+            if let Some(&(c2, r2)) = pts.get(i + 1) {
+                if c2 - c <= d {
+                    for cc in c + 1..c2 {
+                        let t = (cc - c) as f64 / (c2 - c) as f64;
+                        draw(lab, cc, (r as f64 + t * (r2 as f64 - r as f64)).round() as usize);
+                    }
+                }
+            }
+        }
+        // Tip end: the deepest sampled point and its sampled neighbour.
+        let (ti, &(ct, rt)) = pts
+            .iter()
+            .enumerate()
+            .max_by_key(|(_, p)| p.1)
+            .unwrap_or((0, &pts[0]));
+        let nb = [ti.checked_sub(1), Some(ti + 1)]
+            .into_iter()
+            .flatten()
+            .filter_map(|k| pts.get(k))
+            .find(|p| p.0.abs_diff(ct) <= d && p.1 < rt);
+        let Some(&(cn, rn)) = nb else {
+            return;
+        };
+        let slope = (rt as f64 - rn as f64) / (ct as f64 - cn as f64);
+        let step: isize = if ct > cn { 1 } else { -1 };
+        let mut lvl: Vec<u8> = pts
+            .iter()
+            .map(|&(c, r)| img.a_scan(c)[r.min(rows - 1)])
+            .collect();
+        lvl.sort_unstable();
+        let thr = (lvl[lvl.len() / 2] as f64 * 0.6) as u8;
+        for k in 1..=(d + d / 2) as isize {
+            let c = ct as isize + step * k;
+            if c < 0 || c >= a_scans as isize {
+                break;
+            }
+            let r = (rt as f64 + slope * (step * k) as f64).round();
+            if r < 0.0 || r >= rows as f64 {
+                break;
+            }
+            let (c, r) = (c as usize, r as usize);
+            let a = img.a_scan(c);
+            let peak = a[r.saturating_sub(1)..(r + 3).min(rows)]
+                .iter()
+                .copied()
+                .max()
+                .unwrap_or(0);
+            if peak < thr {
+                break;
+            }
+            draw(lab, c, r);
+        }
     }
 }
 
@@ -243,6 +377,7 @@ pub fn realtime_window(
         cols,
         col_offset,
         decimate,
+        col0: 0,
     }
 }
 
@@ -390,17 +525,18 @@ pub fn fill_window(img: &BScan, w: &Window, plane: &mut [f32]) {
 /// The A-scan an input column reads, if any (padding columns read none).
 pub fn source_col(w: &Window, j: usize, a_scans: usize) -> Option<usize> {
     let jj = j.checked_sub(w.col_offset)?;
-    let col = jj * w.decimate + w.decimate / 2;
-    if jj * w.decimate >= a_scans {
+    let start = w.col0 + jj * w.decimate;
+    if start >= a_scans {
         return None;
     }
-    Some(col.min(a_scans - 1))
+    Some((start + w.decimate / 2).min(a_scans - 1))
 }
 
 impl Segmenter for UnetSegmenter {
     fn name(&self) -> &'static str {
         match self.mode {
             InferenceMode::Full => "unet-full",
+            InferenceMode::Realtime { decimate: 1, .. } => "unet-band",
             InferenceMode::Realtime { .. } => "unet",
         }
     }

@@ -126,6 +126,7 @@ fn bad_real_time_settings_are_rejected() {
             band_rows: 300,
             rows_above: 96,
             decimate: 8,
+            refine_tip: true,
         },
     )
     .err()

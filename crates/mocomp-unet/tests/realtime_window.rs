@@ -4,6 +4,7 @@
 use mocomp_core::{B5Scan, Label, ScanSource};
 use mocomp_twin::{Motion, MotionSpec, Twin, TwinSpec};
 use mocomp_unet::segmenter::realtime_window;
+use mocomp_unet::InferenceMode;
 
 #[test]
 fn the_band_covers_ilm_rpe_and_tip() {
@@ -22,12 +23,22 @@ fn the_band_covers_ilm_rpe_and_tip() {
         )
         .unwrap();
         let mut twin = Twin::new(&spec, motion, 4242 + seed, true).unwrap();
-        twin.place_tip_above_ilm(if seed % 2 == 0 { 250.0 } else { -150.0 });
+        // The tasks start the tip up to 400 um above the ILM.
+        twin.place_tip_above_ilm(if seed % 2 == 0 { 100.0 + 10.0 * seed as f64 } else { -150.0 });
         let mut scan = B5Scan::allocate(&g, true);
         twin.advance_to(0.2);
         assert!(twin.poll_scan(0.2, &mut scan).unwrap());
-        let w = realtime_window(&scan.bscans, 288, 96, 8, 32);
-        assert_eq!((w.rows, w.cols, w.decimate), (288, 128, 8));
+        let InferenceMode::Realtime {
+            band_rows,
+            rows_above,
+            decimate,
+            ..
+        } = InferenceMode::REALTIME
+        else {
+            unreachable!()
+        };
+        let w = realtime_window(&scan.bscans, band_rows, rows_above, decimate, 32);
+        assert_eq!((w.rows, w.cols, w.decimate), (352, 96, 11));
         let truth = scan.truth.as_ref().unwrap();
         let (mut inside, mut total) = (0, 0);
         for lab in truth {
