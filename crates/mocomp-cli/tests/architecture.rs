@@ -63,7 +63,12 @@ fn algorithm_crates_stay_pure() {
     }
     // The network crate reads weights but knows nothing of the twin,
     // experiments or the CLI.
-    for f in ["mocomp-twin", "mocomp-experiment", "mocomp-cli", "mocomp-control"] {
+    for f in [
+        "mocomp-twin",
+        "mocomp-experiment",
+        "mocomp-cli",
+        "mocomp-control",
+    ] {
         assert!(
             !deps("mocomp-unet").iter().any(|x| x == f),
             "mocomp-unet depends on {f}"

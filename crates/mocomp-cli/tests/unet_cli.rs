@@ -262,8 +262,17 @@ fn the_shipped_model_meets_its_targets() {
     let d = tmp("unet-shipped");
     let out = d.to_string_lossy().into_owned();
     let so = ok(&mocomp(&[
-        "eval-segmenter", "--segmenter", "unet", "--scenes", "4", "--seed", "100", "--out", &out,
-        "--overlays", "0",
+        "eval-segmenter",
+        "--segmenter",
+        "unet",
+        "--scenes",
+        "4",
+        "--seed",
+        "100",
+        "--out",
+        &out,
+        "--overlays",
+        "0",
     ]));
     let e: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(d.join("eval.json")).unwrap()).unwrap();

@@ -20,9 +20,16 @@ fn median(mut v: Vec<f64>) -> f64 {
 
 fn main() {
     let weights = std::env::args().nth(1).unwrap_or_else(|| {
-        concat!(env!("CARGO_MANIFEST_DIR"), "/../../models/unet-table1.safetensors").into()
+        concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/../../models/unet-table1.safetensors"
+        )
+        .into()
     });
-    let reps: usize = std::env::args().nth(2).and_then(|s| s.parse().ok()).unwrap_or(20);
+    let reps: usize = std::env::args()
+        .nth(2)
+        .and_then(|s| s.parse().ok())
+        .unwrap_or(20);
     let cfg = UnetConfig::table1();
     let device = mocomp_unet::cpu();
     let sd = read_state_dict(std::path::Path::new(&weights)).expect("weights");
@@ -61,7 +68,8 @@ fn main() {
         )
     };
     let classical = time(&mut ClassicalSegmenter::default());
-    let mut rt = UnetSegmenter::new(net.clone(), cfg.clone(), InferenceMode::REALTIME).expect("seg");
+    let mut rt =
+        UnetSegmenter::new(net.clone(), cfg.clone(), InferenceMode::REALTIME).expect("seg");
     let realtime = time(&mut rt);
     let mut norefine = UnetSegmenter::new(
         net.clone(),
@@ -91,9 +99,14 @@ fn main() {
     let fwd = median(
         (0..reps)
             .map(|_| {
-                let x = Tensor::<4>::from_data(TensorData::new(data.clone(), [5, 1, h, w]), &device);
+                let x =
+                    Tensor::<4>::from_data(TensorData::new(data.clone(), [5, 1, h, w]), &device);
                 let t0 = Instant::now();
-                let v = net.forward(x).into_data().try_into_vec::<f32>().expect("logits");
+                let v = net
+                    .forward(x)
+                    .into_data()
+                    .try_into_vec::<f32>()
+                    .expect("logits");
                 std::hint::black_box(v);
                 t0.elapsed().as_secs_f64() * 1e3
             })

@@ -289,7 +289,11 @@ impl UnetSegmenter {
                 if c2 - c <= d {
                     for cc in c + 1..c2 {
                         let t = (cc - c) as f64 / (c2 - c) as f64;
-                        draw(lab, cc, (r as f64 + t * (r2 as f64 - r as f64)).round() as usize);
+                        draw(
+                            lab,
+                            cc,
+                            (r as f64 + t * (r2 as f64 - r as f64)).round() as usize,
+                        );
                     }
                 }
             }

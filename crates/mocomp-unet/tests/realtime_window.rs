@@ -24,7 +24,11 @@ fn the_band_covers_ilm_rpe_and_tip() {
         .unwrap();
         let mut twin = Twin::new(&spec, motion, 4242 + seed, true).unwrap();
         // The tasks start the tip up to 400 um above the ILM.
-        twin.place_tip_above_ilm(if seed % 2 == 0 { 100.0 + 10.0 * seed as f64 } else { -150.0 });
+        twin.place_tip_above_ilm(if seed % 2 == 0 {
+            100.0 + 10.0 * seed as f64
+        } else {
+            -150.0
+        });
         let mut scan = B5Scan::allocate(&g, true);
         twin.advance_to(0.2);
         assert!(twin.poll_scan(0.2, &mut scan).unwrap());
@@ -53,7 +57,9 @@ fn the_band_covers_ilm_rpe_and_tip() {
             }
         }
         let rows_of = |l: Label| {
-            let v: Vec<usize> = (0..g.a_scans).filter_map(|c| truth[2].top_row(c, l)).collect();
+            let v: Vec<usize> = (0..g.a_scans)
+                .filter_map(|c| truth[2].top_row(c, l))
+                .collect();
             (v.iter().min().copied(), v.iter().max().copied())
         };
         println!(
@@ -62,7 +68,10 @@ fn the_band_covers_ilm_rpe_and_tip() {
             rows_of(Label::Rpe),
             (w.row0.iter().min(), w.row0.iter().max())
         );
-        assert!(inside as f64 >= 0.99 * total as f64, "seed {seed}: {inside}/{total} in {w:?}");
+        assert!(
+            inside as f64 >= 0.99 * total as f64,
+            "seed {seed}: {inside}/{total} in {w:?}"
+        );
         let t = twin.truth();
         let tip_row = t.tip_z_um / g.um_per_row;
         let tip_col = (g.col_of(t.tip_x_um).round().max(0.0) as usize).min(g.a_scans - 1);
