@@ -76,6 +76,7 @@ pub struct UnetSegmenter {
     mode: InferenceMode,
     input: Vec<f32>,
     logits: Vec<f32>,
+    argmax: Vec<u8>,
     /// The last window used (for tests and overlays).
     pub last_window: Option<Window>,
 }
@@ -105,6 +106,7 @@ impl UnetSegmenter {
             mode,
             input: Vec::new(),
             logits: Vec::new(),
+            argmax: Vec::new(),
             last_window: None,
         })
     }
@@ -220,12 +222,28 @@ impl UnetSegmenter {
     /// Writes the argmax of B-scan `b`'s logits for window `w` into `lab`
     /// (each input column to the A-scans it stands for; only the rows of
     /// the window are touched).
-    fn write_labels(&self, b: usize, w: &Window, lab: &mut LabelMap) {
+    fn write_labels(&mut self, b: usize, w: &Window, lab: &mut LabelMap) {
         let k = self.cfg.out_channels;
         let (h, wc) = (w.rows, w.cols);
         let plane = h * wc;
         let (a_scans, rows) = (lab.a_scans(), lab.rows());
         let lg = &self.logits[b * k * plane..(b + 1) * k * plane];
+        // Argmax once per input column (row-major pass over the logits),
+        // then copied to every A-scan the column stands for.
+        self.argmax.clear();
+        self.argmax.resize(plane, 0);
+        for (p, a) in self.argmax.iter_mut().enumerate() {
+            let mut best = 0u8;
+            let mut bv = lg[p];
+            for c in 1..k {
+                let v = lg[c * plane + p];
+                if v > bv {
+                    bv = v;
+                    best = c as u8;
+                }
+            }
+            *a = best;
+        }
         let last = (w.col0 + (wc - w.col_offset) * w.decimate).min(a_scans);
         for col in w.col0..last {
             let j = w.col_offset + (col - w.col0) / w.decimate;
@@ -236,17 +254,7 @@ impl UnetSegmenter {
             let r0 = w.row0[j];
             let r_end = (r0 + h).min(rows);
             for (r, d) in dst.iter_mut().enumerate().take(r_end).skip(r0) {
-                let p = (r - r0) * wc + j;
-                let mut best = 0usize;
-                let mut bv = lg[p];
-                for c in 1..k {
-                    let v = lg[c * plane + p];
-                    if v > bv {
-                        bv = v;
-                        best = c;
-                    }
-                }
-                *d = best.min(255) as u8;
+                *d = self.argmax[(r - r0) * wc + j];
             }
         }
     }
