@@ -466,16 +466,20 @@ fn solve3(mut m: [[f64; 4]; 3]) -> Option<[f64; 3]> {
     Some([m[0][3] / m[0][0], m[1][3] / m[1][1], m[2][3] / m[2][2]])
 }
 
-/// Each sampled A-scan's first row where the mean of 6 rows exceeds
-/// the halfway level between the image's median (mostly vitreous) and its
-/// 97th percentile (tissue), over the B5-scan's B-scans (the topmost); or
-/// `None` (shadowed or empty A-scans).
-fn surface_tops(bscans: &[BScan], decimate: usize, used: usize) -> Vec<Option<usize>> {
+/// For each group of `decimate` A-scans, the first row where the mean
+/// over 6 rows, over the group's A-scans (every other one) and over the
+/// B5-scan's B-scans exceeds the halfway level between the image median
+/// (mostly vitreous) and its 97th percentile (tissue); `None` where it never
+/// does (shadowed or empty A-scans). Averaging laterally and across
+/// B-scans removes the speckle that a single A-scan's 6-row mean lets
+/// through when the retina covers little of the image.
+pub fn surface_tops(bscans: &[BScan], decimate: usize, used: usize) -> Vec<Option<usize>> {
     const RUN: usize = 6;
-    let a_scans = bscans[0].a_scans();
+    let (a_scans, rows) = (bscans[0].a_scans(), bscans[0].rows());
+    let d = decimate.max(1);
     let mut hist = [0u32; 256];
     for b in bscans {
-        for c in (0..a_scans).step_by(decimate.max(1)) {
+        for c in (0..a_scans).step_by(d) {
             for &v in b.a_scan(c).iter().step_by(4) {
                 hist[v as usize] += 1;
             }
@@ -494,24 +498,31 @@ fn surface_tops(bscans: &[BScan], decimate: usize, used: usize) -> Vec<Option<us
         255
     };
     let (lo, hi) = (pct(0.5), pct(0.97));
-    let thr_sum = (lo + (hi.saturating_sub(lo)) / 2) * RUN as u32;
+    let thr = (lo + hi.saturating_sub(lo) / 2) as f32;
+    let mut prof = vec![0u32; rows];
     (0..used)
         .map(|jj| {
-            let c = (jj * decimate + decimate / 2).min(a_scans - 1);
-            bscans
-                .iter()
-                .filter_map(|b| {
-                    let a = b.a_scan(c);
-                    let mut sum: u32 = a.iter().take(RUN).map(|&v| v as u32).sum();
-                    for r in 0..a.len().saturating_sub(RUN) {
-                        if sum > thr_sum {
-                            return Some(r);
-                        }
-                        sum = sum + a[r + RUN] as u32 - a[r] as u32;
+            prof.fill(0);
+            let c0 = jj * d;
+            let c1 = (c0 + d).min(a_scans);
+            let mut n = 0u32;
+            for b in bscans {
+                for c in (c0..c1).step_by(2) {
+                    n += 1;
+                    for (p, &v) in prof.iter_mut().zip(b.a_scan(c)) {
+                        *p += v as u32;
                     }
-                    None
-                })
-                .min()
+                }
+            }
+            let lim = thr * (n as usize * RUN) as f32;
+            let mut sum: u32 = prof.iter().take(RUN).sum();
+            for r in 0..rows.saturating_sub(RUN) {
+                if sum as f32 > lim {
+                    return Some(r);
+                }
+                sum = sum + prof[r + RUN] - prof[r];
+            }
+            None
         })
         .collect()
 }
