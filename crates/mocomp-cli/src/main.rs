@@ -63,7 +63,7 @@ pub(crate) struct SegOpts {
     /// UNet architecture (table1, authors; default: from the model card).
     #[arg(long)]
     pub arch: Option<String>,
-    /// UNet input: real-time band (every 11th A-scan), the full B-scan, or
+    /// UNet input: real-time band (every 16th A-scan), the full B-scan, or
     /// the band at full lateral resolution.
     #[arg(long, value_enum)]
     pub unet_mode: Option<UnetModeArg>,

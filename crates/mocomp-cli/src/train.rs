@@ -50,6 +50,16 @@ pub fn run(a: &TrainArgs, command: &str) -> Result<()> {
         patience: a.patience,
     };
     cfg.validate().map_err(user)?;
+    let InferenceMode::Realtime {
+        band_rows: band,
+        rows_above,
+        decimate: dec,
+        ..
+    } = InferenceMode::REALTIME
+    else {
+        return Err(anyhow::anyhow!("the real-time mode has no band"));
+    };
+    let cols = 1000usize.div_ceil(dec).div_ceil(32) * 32;
     let pb = crate::progress_bar(false, "rendering training scenes");
     let (train, val, desc) = match &a.data {
         None => {
@@ -60,8 +70,8 @@ pub fn run(a: &TrainArgs, command: &str) -> Result<()> {
                 "digital twin: {} randomised scenes x 5 B-scans (seeds {}..), validation {} scenes (seeds {}..); \
                  anatomy, depth, tilt, thickness, vessels and shadows, intensity, contrast, speckle, attenuation, \
                  roll-off, needle angle/column/height drawn per scene; crops shaped like the real-time window \
-                 (352 rows x 96 columns) at lateral decimation 11 (p 0.5), 8, 4, 2, 1, +-64 rows band jitter, \
-                 gain 0.8-1.2, offset +-15",
+                 ({band} rows x {cols} columns) at lateral decimation {dec} (p 0.5), 8, 4, 2, 1, +-64 rows band \
+                 jitter, gain 0.8-1.2, offset +-15",
                 a.scenes,
                 TRAIN_SEED_BASE,
                 a.val_scenes,
@@ -99,23 +109,14 @@ pub fn run(a: &TrainArgs, command: &str) -> Result<()> {
         }
     };
     pb.finish_and_clear();
-    let InferenceMode::Realtime {
-        band_rows,
-        rows_above,
-        decimate,
-        ..
-    } = InferenceMode::REALTIME
-    else {
-        return Err(anyhow::anyhow!("the real-time mode has no band"));
-    };
     let mut data = PoolData {
         train,
         val,
         batch: a.batch,
-        rows: band_rows,
-        cols: 1000usize.div_ceil(decimate).div_ceil(32) * 32,
+        rows: band,
+        cols,
         rows_above,
-        decimate,
+        decimate: dec,
         seed: a.seed,
         desc,
     };
@@ -197,10 +198,12 @@ fn write_model(t: &Trainer, data: &PoolData, a: &TrainArgs, command: &str) -> Re
     std::fs::write(&a.out, bytes).with_context(|| format!("cannot write {}", a.out.display()))?;
     let card = ModelCard {
         architecture: s.config.architecture.clone(),
-        input: "one B-scan as f32 raw 8-bit intensities (0..255, no normalisation); real-time window \
-                352 rows x 96 columns (every 11th A-scan); labels 0 background, 1 needle, 2 ILM (ILM to RPE), \
-                3 RPE (8-row band); MONAI key names"
-            .into(),
+        input: format!(
+            "one B-scan as f32 raw 8-bit intensities (0..255, no normalisation); trained on real-time windows \
+             of {} rows x {} columns; labels 0 background, 1 needle, 2 ILM (ILM to RPE), 3 RPE (8-row band); \
+             MONAI key names",
+            data.rows, data.cols
+        ),
         data: data.describe(),
         seed: s.config.seed,
         command: command.to_string(),

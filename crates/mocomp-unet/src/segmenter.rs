@@ -40,13 +40,13 @@ impl InferenceMode {
     /// The default real-time mode: 352 rows (1.16 mm) starting 160 rows
     /// (528 um) above the retina (the tasks start the tip up to 400 um
     /// above the ILM, and RANSAC needs some shaft above the tip), every
-    /// 11th A-scan (44 um apart, 96 input columns; the 42 G needle is
-    /// ~110 um wide, so it still spans 2-3 columns, and the tip is redrawn at
-    /// every A-scan).
+    /// 16th A-scan (64 um apart, 64 input columns; the 42 G needle is
+    /// ~110 um wide, so it spans 1-2 columns, and it is redrawn at every
+    /// A-scan). 5 x 352 x 64 is what fits the 50 ms budget on 2 cores.
     pub const REALTIME: InferenceMode = InferenceMode::Realtime {
         band_rows: 352,
         rows_above: 160,
-        decimate: 11,
+        decimate: 16,
         refine_tip: true,
     };
 }

@@ -42,7 +42,7 @@ fn the_band_covers_ilm_rpe_and_tip() {
             unreachable!()
         };
         let w = realtime_window(&scan.bscans, band_rows, rows_above, decimate, 32);
-        assert_eq!((w.rows, w.cols, w.decimate), (352, 96, 11));
+        assert_eq!((w.rows, w.cols, w.decimate), (352, 64, 16));
         let truth = scan.truth.as_ref().unwrap();
         let (mut inside, mut total) = (0, 0);
         for lab in truth {
