@@ -186,6 +186,7 @@ impl UnetSegmenter {
         {
             if decimate > 1 {
                 for (img, lab) in bscans.iter().zip(out.iter_mut()) {
+                    interpolate_layers(&w, lab);
                     self.refine_needle(img, &w, lab);
                 }
             }
@@ -348,6 +349,49 @@ impl UnetSegmenter {
                 break;
             }
             draw(lab, c, r);
+        }
+    }
+}
+
+/// Between two sampled A-scans that both have an ILM, the A-scans in
+/// between get the ILM and RPE top rows interpolated linearly (instead of
+/// the nearest sample's, a staircase that costs the per-B-scan template
+/// registration its sub-row accuracy). Labels follow the twin's
+/// convention: ILM from the ILM row to the RPE row, an 8-row RPE band.
+fn interpolate_layers(w: &Window, lab: &mut LabelMap) {
+    use mocomp_core::Label;
+    const RPE_BAND: usize = 8;
+    if w.decimate < 2 {
+        return;
+    }
+    let (a_scans, rows) = (lab.a_scans(), lab.rows());
+    let samples: Vec<(usize, Option<usize>, Option<usize>)> = (0..w.cols)
+        .filter_map(|j| source_col(w, j, a_scans))
+        .map(|c| (c, lab.top_row(c, Label::Ilm), lab.top_row(c, Label::Rpe)))
+        .collect();
+    for pair in samples.windows(2) {
+        let ((c0, Some(i0), r0), (c1, Some(i1), r1)) = (pair[0], pair[1]) else {
+            continue;
+        };
+        for c in c0 + 1..c1 {
+            let t = (c - c0) as f64 / (c1 - c0) as f64;
+            let lerp = |a: usize, b: usize| (a as f64 + t * (b as f64 - a as f64)).round() as usize;
+            let ilm = lerp(i0, i1).min(rows);
+            let rpe = match (r0, r1) {
+                (Some(a), Some(b)) => Some(lerp(a, b).min(rows)),
+                _ => None,
+            };
+            let a = lab.a_scan_mut(c);
+            for v in a.iter_mut() {
+                if *v == Label::Ilm as u8 || *v == Label::Rpe as u8 {
+                    *v = 0;
+                }
+            }
+            let ilm_end = rpe.filter(|&r| r > ilm).unwrap_or((ilm + RPE_BAND).min(rows));
+            a[ilm..ilm_end].fill(Label::Ilm as u8);
+            if let Some(r) = rpe {
+                a[r..(r + RPE_BAND).min(rows)].fill(Label::Rpe as u8);
+            }
         }
     }
 }
