@@ -20,7 +20,7 @@ fn main() {
     device.seed(1);
     let net = Unet::new(&cfg, &device).expect("net");
     println!("{arch}: {} parameters", net.num_params());
-    for (n, h, w) in [(5, 352, 96), (5, 320, 256), (5, 1024, 1024)] {
+    for (n, h, w) in [(5, 352, 64), (5, 320, 256), (5, 1024, 1024)] {
         let data: Vec<f32> = (0..n * h * w).map(|i| ((i * 7919) % 255) as f32).collect();
         let mut times = Vec::new();
         let r = if h >= 1024 { reps.min(3) } else { reps };
