@@ -387,7 +387,9 @@ fn interpolate_layers(w: &Window, lab: &mut LabelMap) {
                     *v = 0;
                 }
             }
-            let ilm_end = rpe.filter(|&r| r > ilm).unwrap_or((ilm + RPE_BAND).min(rows));
+            let ilm_end = rpe
+                .filter(|&r| r > ilm)
+                .unwrap_or((ilm + RPE_BAND).min(rows));
             a[ilm..ilm_end].fill(Label::Ilm as u8);
             if let Some(r) = rpe {
                 a[r..(r + RPE_BAND).min(rows)].fill(Label::Rpe as u8);
