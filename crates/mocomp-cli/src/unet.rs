@@ -5,6 +5,7 @@ use mocomp_experiment::{BuiltinSegmenters, ExperimentError, SegmenterConfig, Seg
 use mocomp_perception::Segmenter;
 
 /// The shipped Table I model, relative to this crate's sources.
+#[cfg(feature = "unet")]
 pub const SHIPPED_MODEL: &str = concat!(
     env!("CARGO_MANIFEST_DIR"),
     "/../../models/unet-table1.safetensors"
