@@ -3,22 +3,11 @@
 
 use mocomp_core::{B5Scan, Label, ScanSource};
 use mocomp_twin::{Motion, MotionSpec, Twin, TwinSpec};
-use std::path::{Path, PathBuf};
+mod common;
+
+use common::{mocomp, tmp};
+use std::path::Path;
 use std::process::{Command, Output};
-
-fn mocomp(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_mocomp"))
-        .args(args)
-        .output()
-        .expect("the mocomp binary runs")
-}
-
-fn tmp(name: &str) -> PathBuf {
-    let d = Path::new(env!("CARGO_TARGET_TMPDIR")).join(name);
-    let _ = std::fs::remove_dir_all(&d);
-    std::fs::create_dir_all(&d).unwrap();
-    d
-}
 
 /// Asserts exit code 2, an `error:` line mentioning `needle`, and no panic.
 fn assert_user_error(out: &Output, needle: &str) {

@@ -2,22 +2,11 @@
 //! segment, the closed loop, and bad weights answered with exit code 2.
 #![cfg(feature = "unet")]
 
-use std::path::{Path, PathBuf};
-use std::process::{Command, Output};
+mod common;
 
-fn mocomp(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_mocomp"))
-        .args(args)
-        .output()
-        .expect("the mocomp binary runs")
-}
-
-fn tmp(name: &str) -> PathBuf {
-    let d = Path::new(env!("CARGO_TARGET_TMPDIR")).join(name);
-    let _ = std::fs::remove_dir_all(&d);
-    std::fs::create_dir_all(&d).unwrap();
-    d
-}
+use common::{mocomp, tmp};
+use std::path::Path;
+use std::process::Output;
 
 fn ok(out: &Output) -> String {
     let so = String::from_utf8_lossy(&out.stdout).into_owned();
