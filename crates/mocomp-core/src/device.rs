@@ -5,7 +5,7 @@ use crate::B5Scan;
 
 /// A commanded tip velocity in the OCT/lab frame: `x` along the fast scan
 /// axis, `z` along depth (**downward positive**, as OCT rows).
-#[derive(Debug, Clone, Copy, PartialEq, Default)]
+#[derive(Debug, Clone, Copy, PartialEq, Default, serde::Serialize, serde::Deserialize)]
 pub struct TipVelocity {
     pub vx_mm_per_s: f64,
     pub vz_mm_per_s: f64,
@@ -24,7 +24,7 @@ impl TipVelocity {
 }
 
 /// A measured tip position (robot encoders), um, lab frame.
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct TipPosition {
     pub t_s: f64,
     pub x_um: f64,

@@ -5,6 +5,7 @@
 pub mod config;
 pub mod metrics;
 pub mod output;
+pub mod pipeline;
 pub mod presets;
 pub mod runner;
 pub mod scenes;
@@ -14,9 +15,10 @@ pub use config::{
     TaskConfig, UnetMode,
 };
 pub use metrics::Metrics;
+pub use pipeline::{CommandLoop, LoopEvent, LoopObserver, Perception, TrialStart};
 pub use runner::{
-    run, run_with, BuiltinSegmenters, Phase, RunResult, Sample, ScanEvent, SegmenterFactory,
-    TrialOutcome,
+    run, run_observed, run_with, BuiltinSegmenters, Phase, RunResult, Sample, ScanEvent,
+    SegmenterFactory, TrialOutcome,
 };
 
 use thiserror::Error;

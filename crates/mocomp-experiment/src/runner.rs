@@ -3,50 +3,23 @@
 //! latency comes from the twin's timing model (never from the wall clock, so
 //! runs are bit-reproducible).
 
-use crate::config::{
-    ControllerConfig, Engage, ExperimentConfig, FaultConfig, SegmenterConfig, TaskConfig,
-};
+use crate::config::{ControllerConfig, ExperimentConfig, FaultConfig, SegmenterConfig, TaskConfig};
 use crate::metrics::{lag_and_gain, max_and_rms, period_stats, Metrics};
+pub use crate::pipeline::Phase;
+use crate::pipeline::{
+    CommandLoop, Fired, LoopEvent, LoopObserver, NoObserver, Perception, TrialStart,
+};
 use crate::ExperimentError;
 use mocomp_control::{
-    Controller, InsertionController, InsertionParams, InsertionState, PaperController, PaperParams,
-    PredictiveController, Reason, Supervisor,
+    Controller, InsertionController, InsertionParams, PaperController, PaperParams,
+    PredictiveController,
 };
 use mocomp_core::{B5Scan, LabelMap, Rng, ScanSource, TipPosition, TipRobot, TipVelocity};
 use mocomp_perception::{
-    corrupt_scan, ClassicalSegmenter, OracleSegmenter, ScanMeasurement, Segmenter, SurfaceAnalyzer,
-    Surfaces,
+    corrupt_scan, ClassicalSegmenter, OracleSegmenter, ScanMeasurement, Segmenter,
 };
 use mocomp_twin::{Motion, Twin};
 use std::collections::{BTreeMap, VecDeque};
-
-/// What the robot is doing.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum Phase {
-    /// The OCT and pipeline run, the robot is still (before a hold).
-    Warmup,
-    /// Holding the distance (experiment 1).
-    Hold,
-    /// Inserting towards the target depth.
-    Insert,
-    /// Compensating while the pump injects.
-    Inject,
-    /// After the injection.
-    Done,
-}
-
-impl Phase {
-    /// Name used in CSV files.
-    pub fn as_str(&self) -> &'static str {
-        match self {
-            Phase::Warmup => "warmup",
-            Phase::Hold => "hold",
-            Phase::Insert => "insert",
-            Phase::Inject => "inject",
-            Phase::Done => "done",
-        }
-    }
-}
 
 /// One row of the time series (ground truth from the twin).
 #[derive(Debug, Clone, PartialEq)]
@@ -121,17 +94,6 @@ pub struct RunResult {
     pub metrics: Metrics,
 }
 
-/// The insertion command plus, if enabled, the predicted retinal velocity.
-fn with_feedforward(v: TipVelocity, enabled: bool, c: &dyn Controller, t: f64) -> TipVelocity {
-    match c.retina_velocity_um_per_s(t).filter(|_| enabled) {
-        Some(ff) if ff.is_finite() => TipVelocity {
-            vx_mm_per_s: v.vx_mm_per_s,
-            vz_mm_per_s: v.vz_mm_per_s + ff / 1000.0,
-        },
-        _ => v,
-    }
-}
-
 /// Builds the segmenter a config names. The runner's own builds the
 /// classical and oracle segmenters; the CLI adds the UNet (whose crate this
 /// one does not depend on, so that experiments build without burn).
@@ -162,7 +124,8 @@ impl SegmenterFactory for BuiltinSegmenters {
     }
 }
 
-fn make_controller(
+/// The controller a config names (the paper's speed comes from `motion`).
+pub fn make_controller(
     cfg: &ControllerConfig,
     motion: &Motion,
     duration_s: f64,
@@ -213,6 +176,17 @@ pub fn run_with(
     segmenters: &dyn SegmenterFactory,
     progress: &mut dyn FnMut(f64),
 ) -> Result<RunResult, ExperimentError> {
+    run_observed(cfg, segmenters, &mut NoObserver, progress)
+}
+
+/// Runs an experiment while `observer` (a recorder) watches every scan and
+/// every command decision.
+pub fn run_observed(
+    cfg: &ExperimentConfig,
+    segmenters: &dyn SegmenterFactory,
+    observer: &mut dyn LoopObserver,
+    progress: &mut dyn FnMut(f64),
+) -> Result<RunResult, ExperimentError> {
     cfg.validate()?;
     let (n_trials, trial_len_s) = match &cfg.task {
         TaskConfig::HoldDistance { .. } => (1, cfg.duration_s),
@@ -257,6 +231,7 @@ pub fn run_with(
             seed,
             trial_len_s,
             &mut out,
+            observer,
             &mut |f| progress((trial as f64 + f) / n_trials as f64),
         )?;
         // Errors of this trial.
@@ -452,53 +427,8 @@ impl Faults {
     }
 }
 
-/// The path of a command from the controller to the robot: the supervisor
-/// (if any), then the lost-command fault.
-struct CommandPath {
-    trial: usize,
-    supervisor: Option<Supervisor>,
-    /// Rules active at the previous command (to log new episodes).
-    prev_fired: u8,
-    faults: Faults,
-}
-
-impl CommandPath {
-    /// Sends `requested`; returns what the robot was told.
-    fn send(
-        &mut self,
-        t: f64,
-        requested: TipVelocity,
-        robot: Option<TipPosition>,
-        log: &mut Vec<Intervention>,
-        twin: &mut Twin,
-        controller: &mut dyn Controller,
-    ) -> Result<TipVelocity, ExperimentError> {
-        let v = match self.supervisor.as_mut() {
-            Some(s) => {
-                let (v, fired) = s.filter(t, requested, robot);
-                for r in Supervisor::reasons(fired & !self.prev_fired) {
-                    log.push(Intervention {
-                        trial: self.trial,
-                        t_s: t,
-                        reason: r.name(),
-                    });
-                }
-                self.prev_fired = fired;
-                v
-            }
-            None if requested.is_finite() => requested,
-            None => TipVelocity::ZERO,
-        };
-        if !self.faults.lose_command() {
-            twin.command(t, v)
-                .map_err(|e| ExperimentError::Runtime(e.to_string()))?;
-        }
-        controller.sent(v);
-        Ok(v)
-    }
-}
-
 /// One trial: a fresh eye, needle and robot.
+#[allow(clippy::too_many_arguments)]
 fn run_trial(
     cfg: &ExperimentConfig,
     segmenters: &dyn SegmenterFactory,
@@ -506,12 +436,13 @@ fn run_trial(
     seed: u64,
     max_len_s: f64,
     out: &mut RunResult,
+    observer: &mut dyn LoopObserver,
     progress: &mut dyn FnMut(f64),
 ) -> Result<Option<TrialOutcome>, ExperimentError> {
     let motion = Motion::new(&cfg.motion, seed, max_len_s + 1.0)
         .map_err(|e| ExperimentError::Config(e.to_string()))?;
-    let mut controller = make_controller(&cfg.controller, &motion, cfg.duration_s.max(max_len_s))?;
-    let mut segmenter = segmenters.make(&cfg.segmenter, seed)?;
+    let controller = make_controller(&cfg.controller, &motion, cfg.duration_s.max(max_len_s))?;
+    let segmenter = segmenters.make(&cfg.segmenter, seed)?;
     let mut twin = Twin::new(&cfg.twin, motion, seed, segmenter.needs_pixels())
         .map_err(|e| ExperimentError::Config(e.to_string()))?;
     let g = *twin.geometry();
@@ -525,108 +456,30 @@ fn run_trial(
         } => (start_height_um[0], start_height_um[1]),
     };
     twin.place_tip_above_ilm(rng.range(lo, hi));
-    let (warmup_s, engage) = match &cfg.task {
-        TaskConfig::HoldDistance {
-            warmup_s, engage, ..
-        } => (*warmup_s, *engage),
-        TaskConfig::Injection { .. } => (0.0, Engage::Immediately),
-    };
-    // Last two non-zero scan-to-scan median-ILM changes (engagement rule).
-    let mut engage_prev_ilm: Option<f64> = None;
-    let mut engage_last_delta = 0.0f64;
-    let mut engage_now = false;
-    let mut insertion = match &cfg.task {
-        TaskConfig::HoldDistance { .. } => None,
-        TaskConfig::Injection {
-            target_depth,
-            vmax_mm_per_s,
-            tolerance,
-            retract_mm_per_s,
-            ..
-        } => Some(
-            InsertionController::new(InsertionParams {
-                target_depth: *target_depth,
-                vmax_mm_per_s: *vmax_mm_per_s,
-                tolerance: *tolerance,
-                retract_mm_per_s: *retract_mm_per_s,
-                axis: twin.tool_axis(),
-            })
-            .map_err(|e| ExperimentError::Config(e.to_string()))?,
-        ),
-    };
-    let inject_len_s = match &cfg.task {
-        TaskConfig::Injection {
-            volume_ml,
-            rate_ml_per_min,
-            ..
-        } => 60.0 * volume_ml / rate_ml_per_min,
-        _ => 0.0,
-    };
-    let timeout_s = match &cfg.task {
-        TaskConfig::Injection {
-            insertion_timeout_s,
-            ..
-        } => *insertion_timeout_s,
-        _ => f64::INFINITY,
-    };
-    let is_paper = matches!(cfg.controller, ControllerConfig::Paper { .. });
-    let supervised = cfg.supervisor.enabled && (!is_paper || cfg.supervisor.supervise_paper);
-    let supervisor = if supervised {
-        Some(
-            Supervisor::new(cfg.supervisor.rules, 0.0)
-                .map_err(|e| ExperimentError::Config(e.to_string()))?,
-        )
-    } else {
-        None
-    };
-    // Commands between scans: the predictive controller's rate; a
-    // supervised paper controller is re-checked at 100 Hz.
-    let (tick_period_s, insertion_ff) = match &cfg.controller {
-        ControllerConfig::Predictive(p) => (Some(p.command_period_s), p.insertion_feedforward),
-        ControllerConfig::Paper { .. } => (supervised.then_some(0.01), false),
-    };
-    let mut path = CommandPath {
+    let tool_axis = twin.tool_axis();
+    let insertion = make_insertion(cfg, tool_axis)?;
+    let mut lp = CommandLoop::new(cfg, controller, insertion)?;
+    let mut perception = Perception::new(segmenter, &g, seed);
+    observer.trial_start(&TrialStart {
         trial,
-        supervisor,
-        prev_fired: 0,
-        faults: Faults::new(&cfg.faults, seed),
-    };
-    let mut phase = if insertion.is_some() {
-        Phase::Insert
-    } else if warmup_s > 0.0 {
-        Phase::Warmup
-    } else {
-        Phase::Hold
-    };
+        seed,
+        tool_axis: [tool_axis.0, tool_axis.1],
+    })?;
+    let mut faults = Faults::new(&cfg.faults, seed);
     let mut scan = B5Scan::allocate(&g, true);
-    let mut labels: Vec<LabelMap> = (0..g.n_bscans)
-        .map(|_| LabelMap::zeros(g.a_scans, g.rows))
-        .collect();
-    let mut surfaces = Surfaces::new(g.n_bscans, g.a_scans);
-    let mut analyzer = SurfaceAnalyzer::new(&g, seed);
-    let mut pending: VecDeque<(f64, ScanMeasurement, f64, f64)> = VecDeque::with_capacity(16);
+    let mut pending: VecDeque<(f64, ScanMeasurement, bool, f64, f64)> = VecDeque::with_capacity(16);
     let mut pipeline_free_s = 0.0f64;
     let mut command = TipVelocity::ZERO;
-    let mut requested = TipVelocity::ZERO;
-    let mut insertion_cmd = TipVelocity::ZERO;
-    let mut last_scan: Option<ScanMeasurement> = None;
-    let mut next_tick_s = 0.0f64;
     let dt = mocomp_twin::DT_S;
     let sample_every = ((cfg.output.sample_period_s / dt).round() as usize).max(1);
-    let engage_max_s = if warmup_s > 0.0 && engage == Engage::AtTurningPoint {
-        6.0
-    } else {
-        0.0
-    };
-    let n_steps = ((max_len_s + warmup_s + engage_max_s) / dt).round() as usize;
-    let mut t_engage = if phase == Phase::Hold {
+    let n_steps = ((max_len_s + lp.max_warmup_s()) / dt).round() as usize;
+    let mut t_engage = if lp.phase() == Phase::Hold {
         0.0
     } else {
         f64::INFINITY
     };
     let mut ref_distance = twin.truth().distance_um();
     let mut pending_event: Option<(u64, Option<f64>)> = None;
-    let mut t_inject_start = f64::NAN;
     let mut outcome = TrialOutcome {
         trial,
         inserted: false,
@@ -638,6 +491,15 @@ fn run_trial(
         max_relative_depth: f64::NEG_INFINITY,
         aborted: false,
     };
+    let mut fired: Vec<Fired> = Vec::with_capacity(8);
+    // The robot is told `v` unless the lost-command fault eats it.
+    let deliver = |twin: &mut Twin, faults: &mut Faults, t: f64, v: TipVelocity| {
+        if !faults.lose_command() {
+            twin.command(t, v)
+                .map_err(|e| ExperimentError::Runtime(e.to_string()))?;
+        }
+        Ok::<(), ExperimentError>(())
+    };
     let progress_every = (n_steps / 200).max(1);
     for k in 0..=n_steps {
         let t = k as f64 * dt;
@@ -648,91 +510,54 @@ fn run_trial(
         if twin
             .poll_scan(t, &mut scan)
             .map_err(|e| ExperimentError::Runtime(e.to_string()))?
-            && !path.faults.drop_scan(scan.t_start_s)
+            && !faults.drop_scan(scan.t_start_s)
         {
-            segmenter
-                .segment(&scan, &mut labels)
-                .map_err(|e| ExperimentError::Runtime(e.to_string()))?;
-            path.faults.wrong_scan(&mut labels);
-            surfaces.extract(&labels);
-            let m = analyzer.analyze_timed(&surfaces, scan.seq, scan.t_mid_s(), &scan.t_bscan_s);
-            let done =
-                pipeline_free_s.max(t) + twin.draw_processing_s() + path.faults.latency_spike_s();
+            observer.scan(trial, &scan)?;
+            let (m, tampered) = perception.measure(&scan, &mut |l| faults.wrong_scan(l))?;
+            let done = pipeline_free_s.max(t) + twin.draw_processing_s() + faults.latency_spike_s();
             pipeline_free_s = done;
-            pending.push_back((done, m, scan.t_start_s, scan.t_end_s));
+            pending.push_back((done, m, tampered, scan.t_start_s, scan.t_end_s));
         }
         // Compensation starts after the warm-up.
-        let engage_due = match engage {
-            Engage::Immediately => true,
-            Engage::AtTurningPoint => engage_now || t >= warmup_s + engage_max_s,
-        };
-        if phase == Phase::Warmup && t >= warmup_s && engage_due {
-            phase = Phase::Hold;
+        if lp.engage_due(t) {
             t_engage = t;
             ref_distance = twin.truth().distance_um();
-            let robot = path.faults.robot(t, twin.measured(t));
-            if let Some(m) = last_scan {
-                controller.anchor(t, &m, robot);
-            }
+            let robot = faults.robot(t, twin.measured(t));
+            lp.engage(t, robot);
+            observer.event(&LoopEvent::Engage {
+                trial,
+                t_s: t,
+                robot,
+            })?;
         }
         // Processed scans reach the controller in order.
         while pending.front().is_some_and(|p| p.0 <= t) {
-            let Some((done, m, t0, t1)) = pending.pop_front() else {
+            let Some((done, m, tampered, t0, t1)) = pending.pop_front() else {
                 break;
             };
-            let robot = path.faults.robot(t, twin.measured(t));
-            requested = match phase {
-                Phase::Warmup => {
-                    controller.observe(t, &m, robot);
-                    if let (Some(z), Some(z0)) = (m.ilm_median_um, engage_prev_ilm) {
-                        let d = z - z0;
-                        if d != 0.0 {
-                            if t >= warmup_s && d * engage_last_delta < 0.0 {
-                                engage_now = true;
-                            }
-                            engage_last_delta = d;
-                        }
-                    }
-                    engage_prev_ilm = m.ilm_median_um.or(engage_prev_ilm);
-                    TipVelocity::ZERO
-                }
-                Phase::Hold | Phase::Inject => controller.on_scan(t, &m, robot),
-                Phase::Insert => {
-                    controller.observe(t, &m, robot);
-                    let ins = insertion.as_mut().ok_or_else(|| {
-                        ExperimentError::Runtime("insert phase without insertion controller".into())
-                    })?;
-                    insertion_cmd = ins.on_scan(&m);
-                    if ins.state() == InsertionState::Reached {
-                        phase = Phase::Inject;
-                        outcome.inserted = true;
-                        outcome.insertion_time_s = t;
-                        t_inject_start = t;
-                        ref_distance = twin.truth().distance_um();
-                        controller.anchor(t, &m, robot);
-                        controller.on_tick(t, robot).unwrap_or(TipVelocity::ZERO)
-                    } else {
-                        with_feedforward(insertion_cmd, insertion_ff, controller.as_ref(), t)
-                    }
-                }
-                Phase::Done => TipVelocity::ZERO,
-            };
-            if let Some(s) = path.supervisor.as_mut() {
-                s.on_scan(t, &m, robot);
+            let robot = faults.robot(t, twin.measured(t));
+            let step = lp.on_scan(t, &m, robot, &mut |f| fired.push(f))?;
+            report_fired(trial, &mut fired, &mut out.interventions, observer)?;
+            if step.inserted {
+                outcome.inserted = true;
+                outcome.insertion_time_s = t;
+                ref_distance = twin.truth().distance_um();
             }
-            last_scan = Some(m);
-            command = path.send(
-                t,
-                requested,
+            command = step.command;
+            deliver(&mut twin, &mut faults, t, command)?;
+            observer.event(&LoopEvent::Scan {
+                trial,
+                t_s: t,
+                seq: m.seq,
                 robot,
-                &mut out.interventions,
-                &mut twin,
-                controller.as_mut(),
-            )?;
+                tampered,
+                measurement: m,
+                command,
+            })?;
             pending_event = Some((m.seq, m.ilm_median_um));
             out.scans.push(ScanEvent {
                 trial,
-                phase,
+                phase: lp.phase(),
                 m,
                 t_start_s: t0,
                 t_end_s: t1,
@@ -741,45 +566,37 @@ fn run_trial(
             });
         }
         // Commands between scans.
-        if let Some(tp) = tick_period_s {
-            if t + 1e-9 >= next_tick_s {
-                while next_tick_s <= t + 1e-9 {
-                    next_tick_s += tp;
-                }
-                let robot = path.faults.robot(t, twin.measured(t));
-                requested = match phase {
-                    Phase::Hold | Phase::Inject => {
-                        controller.on_tick(t, robot).unwrap_or(requested)
-                    }
-                    Phase::Insert => {
-                        with_feedforward(insertion_cmd, insertion_ff, controller.as_ref(), t)
-                    }
-                    Phase::Warmup | Phase::Done => TipVelocity::ZERO,
-                };
-                if phase != Phase::Done {
-                    command = path.send(
-                        t,
-                        requested,
-                        robot,
-                        &mut out.interventions,
-                        &mut twin,
-                        controller.as_mut(),
-                    )?;
-                }
+        if lp.tick_due(t) {
+            let robot = faults.robot(t, twin.measured(t));
+            let sent = lp.on_tick(t, robot, &mut |f| fired.push(f));
+            report_fired(trial, &mut fired, &mut out.interventions, observer)?;
+            if let Some(v) = sent {
+                command = v;
+                deliver(&mut twin, &mut faults, t, v)?;
             }
+            observer.event(&LoopEvent::Tick {
+                trial,
+                t_s: t,
+                robot,
+                command: sent,
+            })?;
         }
         let truth = twin.truth();
-        if phase == Phase::Insert && t > timeout_s {
-            phase = Phase::Done;
+        let end = lp.end_step(t);
+        if end.stop || end.aborted {
+            observer.event(&LoopEvent::EndStep {
+                trial,
+                t_s: t,
+                stop: end.stop,
+                aborted: end.aborted,
+            })?;
+        }
+        if end.stop {
             twin.command(t, TipVelocity::ZERO).ok();
             command = TipVelocity::ZERO;
         }
-        // A supervisor retraction stops the pump: the injection is aborted.
-        if phase == Phase::Inject && path.prev_fired & Reason::Retract.bit_mask() != 0 {
-            outcome.aborted = true;
-            phase = Phase::Done;
-        }
-        if phase == Phase::Inject {
+        outcome.aborted |= end.aborted;
+        if lp.phase() == Phase::Inject {
             let d = truth.relative_depth();
             outcome.min_relative_depth = outcome.min_relative_depth.min(d);
             outcome.max_relative_depth = outcome.max_relative_depth.max(d);
@@ -789,8 +606,8 @@ fn run_trial(
             if d > 1.0 {
                 outcome.rpe_violation = true;
             }
-            if t >= t_inject_start + inject_len_s {
-                phase = Phase::Done;
+            if lp.end_injection(t) {
+                observer.event(&LoopEvent::EndInjection { trial, t_s: t })?;
                 twin.command(t, TipVelocity::ZERO).ok();
                 command = TipVelocity::ZERO;
             }
@@ -800,10 +617,10 @@ fn run_trial(
                 .take()
                 .map_or((None, None), |(s, i)| (Some(s), i));
             let distance = truth.distance_um();
-            out.samples.push(Sample {
+            let sample = Sample {
                 trial,
                 t_s: t,
-                phase,
+                phase: lp.phase(),
                 stage_z_um: truth.stage_z_um,
                 retina_z_um: truth.ilm_under_tip_um,
                 needle_tip_z_um: truth.tip_z_um,
@@ -813,12 +630,16 @@ fn run_trial(
                 command_mm_per_s: command.vz_mm_per_s,
                 scan_seq: seq,
                 ilm_measured_um: ilm,
-            });
+            };
+            observer.sample(&sample)?;
+            out.samples.push(sample);
         }
         if k % progress_every == 0 {
             progress(k as f64 / n_steps as f64);
         }
-        if insertion.is_some() && phase == Phase::Done && t > t_inject_start + inject_len_s + 0.5 {
+        let phase = lp.phase();
+        let inject_over = t > lp.inject_start_s() + lp.inject_len_s() + 0.5;
+        if lp.is_injection() && phase == Phase::Done && inject_over {
             break;
         }
         if phase == Phase::Done && !outcome.inserted {
@@ -828,17 +649,66 @@ fn run_trial(
             break;
         }
     }
-    if let Some(s) = path.supervisor {
+    if let Some(s) = lp.supervisor() {
         let m = out.supervisor_counts.get_or_insert_with(BTreeMap::new);
         for (r, n) in s.counts() {
             *m.entry(r.name().to_string()).or_insert(0) += n;
         }
     }
-    if insertion.is_some() {
+    if lp.is_injection() {
         outcome.success =
             outcome.inserted && !outcome.aborted && !outcome.vitreous && !outcome.rpe_violation;
         Ok(Some(outcome))
     } else {
         Ok(None)
     }
+}
+
+/// The insertion controller of an injection task (`None` for a hold task).
+pub fn make_insertion(
+    cfg: &ExperimentConfig,
+    tool_axis: (f64, f64),
+) -> Result<Option<InsertionController>, ExperimentError> {
+    match &cfg.task {
+        TaskConfig::HoldDistance { .. } => Ok(None),
+        TaskConfig::Injection {
+            target_depth,
+            vmax_mm_per_s,
+            tolerance,
+            retract_mm_per_s,
+            ..
+        } => Ok(Some(
+            InsertionController::new(InsertionParams {
+                target_depth: *target_depth,
+                vmax_mm_per_s: *vmax_mm_per_s,
+                tolerance: *tolerance,
+                retract_mm_per_s: *retract_mm_per_s,
+                axis: tool_axis,
+            })
+            .map_err(|e| ExperimentError::Config(e.to_string()))?,
+        )),
+    }
+}
+
+/// Moves the interventions of the last command into the run's log and the
+/// observer's.
+fn report_fired(
+    trial: usize,
+    fired: &mut Vec<Fired>,
+    log: &mut Vec<Intervention>,
+    observer: &mut dyn LoopObserver,
+) -> Result<(), ExperimentError> {
+    for f in fired.drain(..) {
+        observer.event(&LoopEvent::Supervisor {
+            trial,
+            t_s: f.t_s,
+            reason: f.reason.to_string(),
+        })?;
+        log.push(Intervention {
+            trial,
+            t_s: f.t_s,
+            reason: f.reason,
+        });
+    }
+    Ok(())
 }

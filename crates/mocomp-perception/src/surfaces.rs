@@ -63,7 +63,7 @@ impl Surfaces {
 }
 
 /// A needle tip estimate (um, lab/OCT frame, depth downward).
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct TipEstimate {
     pub x_um: f64,
     pub z_um: f64,
@@ -74,7 +74,7 @@ pub struct TipEstimate {
 }
 
 /// What one B5-scan tells about the scene.
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct ScanMeasurement {
     pub seq: u64,
     pub t_mid_s: f64,

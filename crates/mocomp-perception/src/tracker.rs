@@ -47,16 +47,44 @@ impl Default for TrackerParams {
 /// The retina's displacement seen by one B5-scan: one sample per B-scan
 /// (um, downward positive, relative to the template; NaN where a B-scan had
 /// too few ILM columns).
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct RetinaObservation {
     /// Number of B-scans (entries used in the arrays).
     pub n: usize,
     /// Mid-acquisition time of each B-scan.
+    #[serde(with = "nan_as_null")]
     pub t_s: [f64; MAX_BSCANS],
     /// Displacement of each B-scan's ILM.
+    #[serde(with = "nan_as_null")]
     pub dz_um: [f64; MAX_BSCANS],
     /// A-scans that supported each sample.
     pub columns: [u16; MAX_BSCANS],
+}
+
+/// NaN entries travel as `null` (JSON has no NaN).
+mod nan_as_null {
+    use super::MAX_BSCANS;
+    use serde::{Deserialize, Deserializer, Serialize, Serializer};
+
+    pub fn serialize<S: Serializer>(v: &[f64; MAX_BSCANS], s: S) -> Result<S::Ok, S::Error> {
+        let o: Vec<Option<f64>> = v.iter().map(|x| x.is_finite().then_some(*x)).collect();
+        o.serialize(s)
+    }
+
+    pub fn deserialize<'de, D: Deserializer<'de>>(d: D) -> Result<[f64; MAX_BSCANS], D::Error> {
+        let o: Vec<Option<f64>> = Vec::deserialize(d)?;
+        if o.len() != MAX_BSCANS {
+            return Err(serde::de::Error::invalid_length(
+                o.len(),
+                &"one entry per B-scan slot",
+            ));
+        }
+        let mut out = [f64::NAN; MAX_BSCANS];
+        for (x, v) in out.iter_mut().zip(o) {
+            *x = v.unwrap_or(f64::NAN);
+        }
+        Ok(out)
+    }
 }
 
 impl RetinaObservation {

@@ -1,0 +1,544 @@
+//! The per-scan pipeline without the twin: perception (segmenter -> surfaces
+//! -> measurement) and the command loop (task phases, controller, insertion,
+//! supervisor). The twin runner, the ROS node and replay drive the same
+//! code, so a recording replays to the same commands.
+//!
+//! The command loop is driven by four calls, which are also what a recording
+//! logs: [`CommandLoop::try_engage`] (every step during the warm-up),
+//! [`CommandLoop::on_scan`] (a processed scan reaches the controller),
+//! [`CommandLoop::on_tick`] (the command rate between scans) and
+//! [`CommandLoop::end_step`] (time-outs, aborts, the end of an injection).
+
+use crate::config::{ControllerConfig, Engage, ExperimentConfig, TaskConfig};
+use crate::ExperimentError;
+use mocomp_control::{Controller, InsertionController, InsertionState, Reason, Supervisor};
+use mocomp_core::{B5Scan, LabelMap, ScanGeometry, TipPosition, TipVelocity};
+use mocomp_perception::{ScanMeasurement, Segmenter, SurfaceAnalyzer, Surfaces};
+use serde::{Deserialize, Serialize};
+
+/// What the robot is doing.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Phase {
+    /// The OCT and pipeline run, the robot is still (before a hold).
+    Warmup,
+    /// Holding the distance (experiment 1).
+    Hold,
+    /// Inserting towards the target depth.
+    Insert,
+    /// Compensating while the pump injects.
+    Inject,
+    /// After the injection.
+    Done,
+}
+
+impl Phase {
+    /// Name used in CSV files and recordings.
+    pub fn as_str(&self) -> &'static str {
+        match self {
+            Phase::Warmup => "warmup",
+            Phase::Hold => "hold",
+            Phase::Insert => "insert",
+            Phase::Inject => "inject",
+            Phase::Done => "done",
+        }
+    }
+}
+
+/// Segmentation and surface analysis of B5-scans, with buffers owned here
+/// (nothing is allocated per scan).
+pub struct Perception {
+    segmenter: Box<dyn Segmenter>,
+    labels: Vec<LabelMap>,
+    surfaces: Surfaces,
+    analyzer: SurfaceAnalyzer,
+}
+
+impl Perception {
+    /// Perception for scans of geometry `g`; `seed` seeds the RANSAC of the
+    /// needle fit (a recording stores it so replay draws the same).
+    pub fn new(segmenter: Box<dyn Segmenter>, g: &ScanGeometry, seed: u64) -> Self {
+        Perception {
+            segmenter,
+            labels: (0..g.n_bscans)
+                .map(|_| LabelMap::zeros(g.a_scans, g.rows))
+                .collect(),
+            surfaces: Surfaces::new(g.n_bscans, g.a_scans),
+            analyzer: SurfaceAnalyzer::new(g, seed),
+        }
+    }
+
+    /// Whether the segmenter reads pixels (the oracle reads ground truth).
+    pub fn needs_pixels(&self) -> bool {
+        self.segmenter.needs_pixels()
+    }
+
+    /// Measures one B5-scan. `tamper` may alter the label maps before the
+    /// surfaces are extracted (fault injection) and says whether it did.
+    pub fn measure(
+        &mut self,
+        scan: &B5Scan,
+        tamper: &mut dyn FnMut(&mut [LabelMap]) -> bool,
+    ) -> Result<(ScanMeasurement, bool), ExperimentError> {
+        self.segmenter
+            .segment(scan, &mut self.labels)
+            .map_err(|e| ExperimentError::Runtime(e.to_string()))?;
+        let tampered = tamper(&mut self.labels);
+        self.surfaces.extract(&self.labels);
+        let m =
+            self.analyzer
+                .analyze_timed(&self.surfaces, scan.seq, scan.t_mid_s(), &scan.t_bscan_s);
+        Ok((m, tampered))
+    }
+
+    /// The label maps of the last measured scan.
+    pub fn labels(&self) -> &[LabelMap] {
+        &self.labels
+    }
+}
+
+/// What a processed scan did to the loop.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ScanStep {
+    /// The command to send (already through the supervisor).
+    pub command: TipVelocity,
+    /// The insertion reached its target with this scan (the injection starts).
+    pub inserted: bool,
+}
+
+/// What [`CommandLoop::end_step`] decided.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct StepEnd {
+    /// The task ended now: the robot must be stopped (zero, not supervised).
+    pub stop: bool,
+    /// A supervisor retraction aborted the injection.
+    pub aborted: bool,
+}
+
+/// A supervisor intervention, as the command loop logs it.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Fired {
+    pub t_s: f64,
+    pub reason: &'static str,
+}
+
+/// The command side of the loop: task phases, controller, insertion,
+/// supervisor. Pure: time and robot readings come in as arguments.
+pub struct CommandLoop {
+    phase: Phase,
+    controller: Box<dyn Controller>,
+    insertion: Option<InsertionController>,
+    supervisor: Option<Supervisor>,
+    prev_fired: u8,
+    warmup_s: f64,
+    engage: Engage,
+    engage_max_s: f64,
+    engage_prev_ilm: Option<f64>,
+    engage_last_delta: f64,
+    engage_now: bool,
+    timeout_s: f64,
+    inject_len_s: f64,
+    t_inject_start: f64,
+    insertion_ff: bool,
+    tick_period_s: Option<f64>,
+    next_tick_s: f64,
+    requested: TipVelocity,
+    insertion_cmd: TipVelocity,
+    last_scan: Option<ScanMeasurement>,
+}
+
+/// The insertion command plus, if enabled, the predicted retinal velocity.
+fn with_feedforward(v: TipVelocity, enabled: bool, c: &dyn Controller, t: f64) -> TipVelocity {
+    match c.retina_velocity_um_per_s(t).filter(|_| enabled) {
+        Some(ff) if ff.is_finite() => TipVelocity {
+            vx_mm_per_s: v.vx_mm_per_s,
+            vz_mm_per_s: v.vz_mm_per_s + ff / 1000.0,
+        },
+        _ => v,
+    }
+}
+
+impl CommandLoop {
+    /// The loop of `cfg`'s task around `controller`; `insertion` is required
+    /// for an injection task.
+    pub fn new(
+        cfg: &ExperimentConfig,
+        controller: Box<dyn Controller>,
+        insertion: Option<InsertionController>,
+    ) -> Result<Self, ExperimentError> {
+        let (warmup_s, engage) = match &cfg.task {
+            TaskConfig::HoldDistance {
+                warmup_s, engage, ..
+            } => (*warmup_s, *engage),
+            TaskConfig::Injection { .. } => (0.0, Engage::Immediately),
+        };
+        let (timeout_s, inject_len_s) = match &cfg.task {
+            TaskConfig::Injection {
+                insertion_timeout_s,
+                volume_ml,
+                rate_ml_per_min,
+                ..
+            } => (*insertion_timeout_s, 60.0 * volume_ml / rate_ml_per_min),
+            TaskConfig::HoldDistance { .. } => (f64::INFINITY, 0.0),
+        };
+        let is_injection = matches!(cfg.task, TaskConfig::Injection { .. });
+        if is_injection != insertion.is_some() {
+            return Err(ExperimentError::Config(
+                "an injection task needs an insertion controller (and a hold task none)".into(),
+            ));
+        }
+        let is_paper = matches!(cfg.controller, ControllerConfig::Paper { .. });
+        let supervised = cfg.supervisor.enabled && (!is_paper || cfg.supervisor.supervise_paper);
+        let supervisor = if supervised {
+            Some(
+                Supervisor::new(cfg.supervisor.rules, 0.0)
+                    .map_err(|e| ExperimentError::Config(e.to_string()))?,
+            )
+        } else {
+            None
+        };
+        // Commands between scans: the predictive controller's rate; a
+        // supervised paper controller is re-checked at 100 Hz.
+        let (tick_period_s, insertion_ff) = match &cfg.controller {
+            ControllerConfig::Predictive(p) => (Some(p.command_period_s), p.insertion_feedforward),
+            ControllerConfig::Paper { .. } => (supervised.then_some(0.01), false),
+        };
+        let phase = if is_injection {
+            Phase::Insert
+        } else if warmup_s > 0.0 {
+            Phase::Warmup
+        } else {
+            Phase::Hold
+        };
+        Ok(CommandLoop {
+            phase,
+            controller,
+            insertion,
+            supervisor,
+            prev_fired: 0,
+            warmup_s,
+            engage,
+            engage_max_s: if warmup_s > 0.0 && engage == Engage::AtTurningPoint {
+                6.0
+            } else {
+                0.0
+            },
+            engage_prev_ilm: None,
+            engage_last_delta: 0.0,
+            engage_now: false,
+            timeout_s,
+            inject_len_s,
+            t_inject_start: f64::NAN,
+            insertion_ff,
+            tick_period_s,
+            next_tick_s: 0.0,
+            requested: TipVelocity::ZERO,
+            insertion_cmd: TipVelocity::ZERO,
+            last_scan: None,
+        })
+    }
+
+    pub fn phase(&self) -> Phase {
+        self.phase
+    }
+    /// Longest warm-up including the wait for a turning point (s).
+    pub fn max_warmup_s(&self) -> f64 {
+        self.warmup_s + self.engage_max_s
+    }
+    /// When the injection started (NaN before).
+    pub fn inject_start_s(&self) -> f64 {
+        self.t_inject_start
+    }
+    pub fn inject_len_s(&self) -> f64 {
+        self.inject_len_s
+    }
+    pub fn controller(&self) -> &dyn Controller {
+        self.controller.as_ref()
+    }
+    /// The supervisor, if this loop is supervised.
+    pub fn supervisor(&self) -> Option<&Supervisor> {
+        self.supervisor.as_ref()
+    }
+    /// Rules active at the last command (bit mask of [`Reason`]).
+    pub fn fired(&self) -> u8 {
+        self.prev_fired
+    }
+
+    /// Whether compensation engages now (warm-up over and, if asked, the
+    /// retina at a turning point). `robot` is read only if it does.
+    pub fn engage_due(&self, t: f64) -> bool {
+        let due = match self.engage {
+            Engage::Immediately => true,
+            Engage::AtTurningPoint => self.engage_now || t >= self.warmup_s + self.engage_max_s,
+        };
+        self.phase == Phase::Warmup && t >= self.warmup_s && due
+    }
+
+    /// Engages compensation at `t` (call when [`Self::engage_due`]).
+    pub fn engage(&mut self, t: f64, robot: Option<TipPosition>) {
+        self.phase = Phase::Hold;
+        if let Some(m) = self.last_scan {
+            self.controller.anchor(t, &m, robot);
+        }
+    }
+
+    /// The supervisor (if any) filters `requested`; new interventions go to
+    /// `log`. The controller learns what was sent.
+    fn supervise(
+        &mut self,
+        t: f64,
+        requested: TipVelocity,
+        robot: Option<TipPosition>,
+        log: &mut dyn FnMut(Fired),
+    ) -> TipVelocity {
+        let v = match self.supervisor.as_mut() {
+            Some(s) => {
+                let (v, fired) = s.filter(t, requested, robot);
+                for r in Supervisor::reasons(fired & !self.prev_fired) {
+                    log(Fired {
+                        t_s: t,
+                        reason: r.name(),
+                    });
+                }
+                self.prev_fired = fired;
+                v
+            }
+            None if requested.is_finite() => requested,
+            None => TipVelocity::ZERO,
+        };
+        self.controller.sent(v);
+        v
+    }
+
+    /// A processed scan reaches the controller at `t`.
+    pub fn on_scan(
+        &mut self,
+        t: f64,
+        m: &ScanMeasurement,
+        robot: Option<TipPosition>,
+        log: &mut dyn FnMut(Fired),
+    ) -> Result<ScanStep, ExperimentError> {
+        let mut inserted = false;
+        self.requested = match self.phase {
+            Phase::Warmup => {
+                self.controller.observe(t, m, robot);
+                if let (Some(z), Some(z0)) = (m.ilm_median_um, self.engage_prev_ilm) {
+                    let d = z - z0;
+                    if d != 0.0 {
+                        if t >= self.warmup_s && d * self.engage_last_delta < 0.0 {
+                            self.engage_now = true;
+                        }
+                        self.engage_last_delta = d;
+                    }
+                }
+                self.engage_prev_ilm = m.ilm_median_um.or(self.engage_prev_ilm);
+                TipVelocity::ZERO
+            }
+            Phase::Hold | Phase::Inject => self.controller.on_scan(t, m, robot),
+            Phase::Insert => {
+                self.controller.observe(t, m, robot);
+                let ins = self.insertion.as_mut().ok_or_else(|| {
+                    ExperimentError::Runtime("insert phase without insertion controller".into())
+                })?;
+                self.insertion_cmd = ins.on_scan(m);
+                if ins.state() == InsertionState::Reached {
+                    self.phase = Phase::Inject;
+                    inserted = true;
+                    self.t_inject_start = t;
+                    self.controller.anchor(t, m, robot);
+                    self.controller
+                        .on_tick(t, robot)
+                        .unwrap_or(TipVelocity::ZERO)
+                } else {
+                    with_feedforward(
+                        self.insertion_cmd,
+                        self.insertion_ff,
+                        self.controller.as_ref(),
+                        t,
+                    )
+                }
+            }
+            Phase::Done => TipVelocity::ZERO,
+        };
+        if let Some(s) = self.supervisor.as_mut() {
+            s.on_scan(t, m, robot);
+        }
+        self.last_scan = Some(*m);
+        let command = self.supervise(t, self.requested, robot, log);
+        Ok(ScanStep { command, inserted })
+    }
+
+    /// Whether a between-scan command is due at `t` (advances the schedule).
+    pub fn tick_due(&mut self, t: f64) -> bool {
+        match self.tick_period_s {
+            Some(tp) if t + 1e-9 >= self.next_tick_s => {
+                while self.next_tick_s <= t + 1e-9 {
+                    self.next_tick_s += tp;
+                }
+                true
+            }
+            _ => false,
+        }
+    }
+
+    /// The between-scan command at `t` (call when [`Self::tick_due`]);
+    /// `None` once the task is done (nothing is sent).
+    pub fn on_tick(
+        &mut self,
+        t: f64,
+        robot: Option<TipPosition>,
+        log: &mut dyn FnMut(Fired),
+    ) -> Option<TipVelocity> {
+        self.requested = match self.phase {
+            Phase::Hold | Phase::Inject => {
+                self.controller.on_tick(t, robot).unwrap_or(self.requested)
+            }
+            Phase::Insert => with_feedforward(
+                self.insertion_cmd,
+                self.insertion_ff,
+                self.controller.as_ref(),
+                t,
+            ),
+            Phase::Warmup | Phase::Done => TipVelocity::ZERO,
+        };
+        if self.phase == Phase::Done {
+            None
+        } else {
+            Some(self.supervise(t, self.requested, robot, log))
+        }
+    }
+
+    /// End of a time step, before the caller's bookkeeping of the injection:
+    /// the insertion time-out and a supervisor abort.
+    pub fn end_step(&mut self, t: f64) -> StepEnd {
+        let mut e = StepEnd::default();
+        if self.phase == Phase::Insert && t > self.timeout_s {
+            self.phase = Phase::Done;
+            e.stop = true;
+        }
+        // A supervisor retraction stops the pump: the injection is aborted.
+        if self.phase == Phase::Inject && self.prev_fired & Reason::Retract.bit_mask() != 0 {
+            e.aborted = true;
+            self.phase = Phase::Done;
+        }
+        e
+    }
+
+    /// After the caller's bookkeeping: the injection ends when the pump has
+    /// delivered the volume. Returns whether the robot must be stopped.
+    pub fn end_injection(&mut self, t: f64) -> bool {
+        if self.phase == Phase::Inject && t >= self.t_inject_start + self.inject_len_s {
+            self.phase = Phase::Done;
+            true
+        } else {
+            false
+        }
+    }
+}
+
+impl CommandLoop {
+    /// Whether this is an injection task.
+    pub fn is_injection(&self) -> bool {
+        self.insertion.is_some()
+    }
+}
+
+/// The start of a trial: what replay needs to rebuild its loop.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct TrialStart {
+    pub trial: usize,
+    /// The trial's seed (perception's RANSAC, the paper controller's speed).
+    pub seed: u64,
+    /// Unit tool axis (x, z) in the image plane (the insertion direction).
+    pub tool_axis: [f64; 2],
+}
+
+/// What the command loop was told and what it answered, in order. A
+/// recording logs these; replay issues the same calls and compares.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "event", rename_all = "snake_case")]
+pub enum LoopEvent {
+    /// Compensation engaged after the warm-up.
+    Engage {
+        trial: usize,
+        t_s: f64,
+        robot: Option<TipPosition>,
+    },
+    /// A processed scan reached the controller.
+    Scan {
+        trial: usize,
+        t_s: f64,
+        seq: u64,
+        robot: Option<TipPosition>,
+        /// The fault injector altered this scan's labels (replay reuses the
+        /// recorded measurement instead of re-segmenting).
+        tampered: bool,
+        measurement: ScanMeasurement,
+        command: TipVelocity,
+    },
+    /// A between-scan command (`None`: the task was over, nothing sent).
+    Tick {
+        trial: usize,
+        t_s: f64,
+        robot: Option<TipPosition>,
+        command: Option<TipVelocity>,
+    },
+    /// The insertion timed out (`stop`) or the supervisor aborted.
+    EndStep {
+        trial: usize,
+        t_s: f64,
+        stop: bool,
+        aborted: bool,
+    },
+    /// The pump finished: the injection is over.
+    EndInjection { trial: usize, t_s: f64 },
+    /// A supervisor rule became active.
+    Supervisor {
+        trial: usize,
+        t_s: f64,
+        reason: String,
+    },
+}
+
+impl LoopEvent {
+    pub fn t_s(&self) -> f64 {
+        match self {
+            LoopEvent::Engage { t_s, .. }
+            | LoopEvent::Scan { t_s, .. }
+            | LoopEvent::Tick { t_s, .. }
+            | LoopEvent::EndStep { t_s, .. }
+            | LoopEvent::EndInjection { t_s, .. }
+            | LoopEvent::Supervisor { t_s, .. } => *t_s,
+        }
+    }
+    /// The command this event sent, if any.
+    pub fn command(&self) -> Option<TipVelocity> {
+        match self {
+            LoopEvent::Scan { command, .. } => Some(*command),
+            LoopEvent::Tick { command, .. } => *command,
+            _ => None,
+        }
+    }
+}
+
+/// Watches a run as it happens (a recorder). Errors stop the run: a
+/// recording is never truncated silently.
+pub trait LoopObserver {
+    fn trial_start(&mut self, _t: &TrialStart) -> Result<(), ExperimentError> {
+        Ok(())
+    }
+    /// A B5-scan entered the pipeline.
+    fn scan(&mut self, _trial: usize, _scan: &B5Scan) -> Result<(), ExperimentError> {
+        Ok(())
+    }
+    fn event(&mut self, _e: &LoopEvent) -> Result<(), ExperimentError> {
+        Ok(())
+    }
+    /// A ground-truth sample of the twin (absent on real hardware).
+    fn sample(&mut self, _s: &crate::runner::Sample) -> Result<(), ExperimentError> {
+        Ok(())
+    }
+}
+
+/// Observes nothing.
+pub struct NoObserver;
+impl LoopObserver for NoObserver {}
