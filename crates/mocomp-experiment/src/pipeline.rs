@@ -472,7 +472,7 @@ pub enum LoopEvent {
         /// The fault injector altered this scan's labels (replay reuses the
         /// recorded measurement instead of re-segmenting).
         tampered: bool,
-        measurement: ScanMeasurement,
+        measurement: Box<ScanMeasurement>,
         command: TipVelocity,
     },
     /// A between-scan command (`None`: the task was over, nothing sent).

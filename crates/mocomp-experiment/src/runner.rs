@@ -551,7 +551,7 @@ fn run_trial(
                 seq: m.seq,
                 robot,
                 tampered,
-                measurement: m,
+                measurement: Box::new(m),
                 command,
             })?;
             pending_event = Some((m.seq, m.ilm_median_um));
