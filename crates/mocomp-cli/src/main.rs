@@ -8,6 +8,8 @@ mod credibility;
 mod dataset;
 mod eval;
 mod figures;
+mod replay;
+mod ros;
 mod segment;
 #[cfg(feature = "unet")]
 mod train;
@@ -170,7 +172,32 @@ enum Cmd {
         /// Hide the progress bar.
         #[arg(long)]
         quiet: bool,
+        /// Record the run (B-scans, measurements, commands, robot, supervisor,
+        /// truth) to this MCAP file, for viewers and `mocomp replay`.
+        #[arg(long)]
+        record: Option<PathBuf>,
     },
+    /// Re-run the pipeline offline on a recording's scans and timestamps and
+    /// compare its commands with the recorded ones.
+    Replay {
+        /// An MCAP file written by `run --record`, `node --record` or
+        /// `twin-node --record`.
+        file: PathBuf,
+        #[command(flatten)]
+        seg: SegOpts,
+        /// Controller (default: the recorded one).
+        #[arg(long, value_enum)]
+        controller: Option<CtrlArg>,
+        /// Write the comparison as JSON here.
+        #[arg(long)]
+        out: Option<PathBuf>,
+    },
+    /// The pipeline as a ROS 1 node: B-scans and robot pose in, tip
+    /// velocities out (the authors' topics by default).
+    Node(ros::NodeArgs),
+    /// The digital twin as ROS 1 nodes: an OCT publishing B-scans and a robot
+    /// taking velocity commands and publishing its pose, in real time.
+    TwinNode(ros::TwinNodeArgs),
     /// Segment grey B-scan images (PNG, JPEG, TIFF) and write overlays and
     /// per-A-scan surface rows.
     Segment {
@@ -300,6 +327,7 @@ fn dispatch(cli: Cli) -> Result<()> {
             out,
             print_config,
             quiet,
+            record,
         } => {
             let mut cfg = exp.load()?;
             if let Some(c) = controller {
@@ -310,8 +338,16 @@ fn dispatch(cli: Cli) -> Result<()> {
                 print!("{}", cfg.to_toml());
                 return Ok(());
             }
-            run_and_write(&cfg, &out, quiet)
+            run_and_write(&cfg, &out, quiet, record.as_deref())
         }
+        Cmd::Replay {
+            file,
+            seg,
+            controller,
+            out,
+        } => replay::run(&file, &seg, controller, out.as_deref()),
+        Cmd::Node(args) => ros::node(&args),
+        Cmd::TwinNode(args) => ros::twin_node(&args),
         Cmd::Compare {
             exp,
             seeds,
@@ -498,12 +534,35 @@ fn progress_bar(quiet: bool, msg: &str) -> indicatif::ProgressBar {
     pb
 }
 
-fn run_and_write(cfg: &ExperimentConfig, out: &Path, quiet: bool) -> Result<()> {
+fn run_and_write(
+    cfg: &ExperimentConfig,
+    out: &Path,
+    quiet: bool,
+    record: Option<&Path>,
+) -> Result<()> {
     std::fs::create_dir_all(out)
         .with_context(|| format!("cannot create output folder {}", out.display()))?;
     let pb = progress_bar(quiet, &format!("{} seed {}", cfg.name, cfg.seed));
     let t0 = Instant::now();
-    let res = mocomp_experiment::run_with(cfg, segmenters(), &mut |f| {
+    let mut recorder = match record {
+        Some(p) => Some(
+            mocomp_record::Recorder::create(
+                p,
+                &mocomp_record::RunInfo {
+                    source: "twin".into(),
+                    config_toml: cfg.to_toml(),
+                },
+            )
+            .map_err(user)?,
+        ),
+        None => None,
+    };
+    let mut no = mocomp_experiment::pipeline::NoObserver;
+    let observer: &mut dyn mocomp_experiment::LoopObserver = match recorder.as_mut() {
+        Some(r) => r,
+        None => &mut no,
+    };
+    let res = mocomp_experiment::run_observed(cfg, segmenters(), observer, &mut |f| {
         pb.set_position((f * 1000.0) as u64)
     })
     .map_err(|e| match e {
@@ -511,6 +570,10 @@ fn run_and_write(cfg: &ExperimentConfig, out: &Path, quiet: bool) -> Result<()> 
         other => user(other),
     })?;
     pb.finish_and_clear();
+    if let (Some(r), Some(p)) = (recorder, record) {
+        let n = r.finish()?;
+        println!("  recorded {n} messages to {}", p.display());
+    }
     let wall = t0.elapsed().as_secs_f64();
     let write = |name: &str, data: &[u8]| -> Result<()> {
         let p = out.join(name);

@@ -64,6 +64,12 @@ pub trait Controller: Send {
     fn retina_velocity_um_per_s(&self, _now_s: f64) -> Option<f64> {
         None
     }
+    /// Predicted retinal displacement (um, downward positive, relative to
+    /// the registration template) at the moment a command sent now takes
+    /// effect; for state topics and recordings.
+    fn retina_prediction_um(&self, _now_s: f64) -> Option<f64> {
+        None
+    }
     /// The command actually sent to the robot (after the supervisor), so
     /// that dead reckoning uses what the robot was told.
     fn sent(&mut self, _v: TipVelocity) {}

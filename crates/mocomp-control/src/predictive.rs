@@ -344,6 +344,13 @@ impl Controller for PredictiveController {
         self.est.predict(now_s + self.p.horizon_s).map(|x| x.1)
     }
 
+    fn retina_prediction_um(&self, now_s: f64) -> Option<f64> {
+        if now_s - self.est.time_s() > self.p.coast_max_s {
+            return None;
+        }
+        self.est.predict(now_s + self.p.horizon_s).map(|x| x.0)
+    }
+
     fn sent(&mut self, v: TipVelocity) {
         if v.vz_mm_per_s.is_finite() {
             self.last_cmd_um_per_s = v.vz_mm_per_s * UM_PER_MM;

@@ -7,6 +7,7 @@ pub mod metrics;
 pub mod output;
 pub mod pipeline;
 pub mod presets;
+pub mod replay;
 pub mod runner;
 pub mod scenes;
 
@@ -16,6 +17,7 @@ pub use config::{
 };
 pub use metrics::Metrics;
 pub use pipeline::{CommandLoop, LoopEvent, LoopObserver, Perception, TrialStart};
+pub use replay::{ReplayReport, Replayer};
 pub use runner::{
     run, run_observed, run_with, BuiltinSegmenters, Phase, RunResult, Sample, ScanEvent,
     SegmenterFactory, TrialOutcome,

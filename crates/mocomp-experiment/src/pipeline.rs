@@ -17,7 +17,8 @@ use mocomp_perception::{ScanMeasurement, Segmenter, SurfaceAnalyzer, Surfaces};
 use serde::{Deserialize, Serialize};
 
 /// What the robot is doing.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
 pub enum Phase {
     /// The OCT and pipeline run, the robot is still (before a hold).
     Warmup,
@@ -474,6 +475,8 @@ pub enum LoopEvent {
         tampered: bool,
         measurement: Box<ScanMeasurement>,
         command: TipVelocity,
+        /// The controller's predicted retinal displacement (um, downward).
+        predicted_um: Option<f64>,
     },
     /// A between-scan command (`None`: the task was over, nothing sent).
     Tick {
@@ -481,6 +484,7 @@ pub enum LoopEvent {
         t_s: f64,
         robot: Option<TipPosition>,
         command: Option<TipVelocity>,
+        predicted_um: Option<f64>,
     },
     /// The insertion timed out (`stop`) or the supervisor aborted.
     EndStep {

@@ -22,7 +22,7 @@ use mocomp_twin::{Motion, Twin};
 use std::collections::{BTreeMap, VecDeque};
 
 /// One row of the time series (ground truth from the twin).
-#[derive(Debug, Clone, PartialEq)]
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
 pub struct Sample {
     pub trial: usize,
     pub t_s: f64,
@@ -162,6 +162,34 @@ pub fn segmenter_name(cfg: &SegmenterConfig) -> &'static str {
     }
 }
 
+/// Number of trials and the longest a trial can last (s).
+pub fn trials_and_length(cfg: &ExperimentConfig) -> (usize, f64) {
+    match &cfg.task {
+        TaskConfig::HoldDistance { .. } => (1, cfg.duration_s),
+        TaskConfig::Injection {
+            trials,
+            volume_ml,
+            rate_ml_per_min,
+            insertion_timeout_s,
+            ..
+        } => (
+            *trials,
+            insertion_timeout_s + 60.0 * volume_ml / rate_ml_per_min + 1.0,
+        ),
+    }
+}
+
+/// The controller of one trial, as the runner builds it.
+pub fn trial_controller(
+    cfg: &ExperimentConfig,
+    seed: u64,
+) -> Result<Box<dyn Controller>, ExperimentError> {
+    let (_, max_len_s) = trials_and_length(cfg);
+    let motion = Motion::new(&cfg.motion, seed, max_len_s + 1.0)
+        .map_err(|e| ExperimentError::Config(e.to_string()))?;
+    make_controller(&cfg.controller, &motion, cfg.duration_s.max(max_len_s))
+}
+
 /// Runs an experiment. `progress` receives the completed fraction.
 pub fn run(
     cfg: &ExperimentConfig,
@@ -188,19 +216,7 @@ pub fn run_observed(
     progress: &mut dyn FnMut(f64),
 ) -> Result<RunResult, ExperimentError> {
     cfg.validate()?;
-    let (n_trials, trial_len_s) = match &cfg.task {
-        TaskConfig::HoldDistance { .. } => (1, cfg.duration_s),
-        TaskConfig::Injection {
-            trials,
-            volume_ml,
-            rate_ml_per_min,
-            insertion_timeout_s,
-            ..
-        } => (
-            *trials,
-            insertion_timeout_s + 60.0 * volume_ml / rate_ml_per_min + 1.0,
-        ),
-    };
+    let (n_trials, trial_len_s) = trials_and_length(cfg);
     let mut out = RunResult {
         samples: Vec::new(),
         scans: Vec::new(),
@@ -553,6 +569,7 @@ fn run_trial(
                 tampered,
                 measurement: Box::new(m),
                 command,
+                predicted_um: lp.controller().retina_prediction_um(t),
             })?;
             pending_event = Some((m.seq, m.ilm_median_um));
             out.scans.push(ScanEvent {
@@ -579,6 +596,7 @@ fn run_trial(
                 t_s: t,
                 robot,
                 command: sent,
+                predicted_um: lp.controller().retina_prediction_um(t),
             })?;
         }
         let truth = twin.truth();

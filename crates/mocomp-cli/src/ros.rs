@@ -1,0 +1,926 @@
+//! `mocomp node` and `mocomp twin-node`: the pipeline and the digital twin
+//! as ROS 1 nodes (a thin adapter around `mocomp-ros`; the pipeline is the
+//! same `Perception` + `CommandLoop` the twin runner drives).
+//!
+//! Frames: the robot's Cartesian frame (mm) has x along the OCT fast axis
+//! and z = `z_sign` x OCT depth. The default `z_sign = -1` assumes the
+//! robot's +Z points up, away from the eye (SHER's base frame as we read
+//! it; not verified on the robot: check it before closing the loop).
+//!
+//! Time: everything runs on ROS (wall-clock) time, shifted so that the
+//! node starts at t = 0; B-scan stamps are acquisition times.
+
+use crate::{load_experiment, segmenters, set_controller, user, CtrlArg, SegOpts};
+use anyhow::{anyhow, Context, Result};
+use clap::Args;
+use mocomp_core::{B5Scan, BScan, Rng, ScanSource, TipPosition, TipRobot, TipVelocity};
+use mocomp_experiment::pipeline::{CommandLoop, Fired, LoopEvent, Perception, TrialStart};
+use mocomp_experiment::runner::trial_controller;
+use mocomp_experiment::{ExperimentConfig, TaskConfig};
+use mocomp_record::{Recorder, RunInfo};
+use mocomp_ros::msg::{
+    Float64, Header, Image, PoseStamped, Quaternion, RosString, Time, Transform, TwistStamped,
+    Vector3,
+};
+use mocomp_ros::{Node, NodeOptions, Publisher, RosError, Subscriber};
+use mocomp_twin::{Motion, Twin};
+use std::collections::BTreeMap;
+use std::path::PathBuf;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::{Duration, Instant};
+
+static SHUTDOWN: AtomicBool = AtomicBool::new(false);
+
+extern "C" fn on_signal(_: libc::c_int) {
+    SHUTDOWN.store(true, Ordering::SeqCst);
+}
+
+/// SIGINT and SIGTERM ask the loop to stop (it then stops the robot).
+fn install_signal_handlers() {
+    // SAFETY: the handler only stores to an atomic, which is signal-safe.
+    unsafe {
+        libc::signal(libc::SIGINT, on_signal as *const () as libc::sighandler_t);
+        libc::signal(libc::SIGTERM, on_signal as *const () as libc::sighandler_t);
+    }
+}
+
+/// Wall-clock seconds since the epoch (ROS time). The adapter's clock; the
+/// pipeline only sees differences from the node's start.
+fn wall_s() -> f64 {
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0.0, |d| d.as_secs_f64())
+}
+
+/// How to reach ROS and which topics to use (both nodes).
+#[derive(Args, Debug, Clone)]
+pub struct RosOpts {
+    /// ROS master (default: $ROS_MASTER_URI, else http://localhost:11311/).
+    #[arg(long)]
+    master_uri: Option<String>,
+    /// Address other nodes reach us at (default: $ROS_IP, $ROS_HOSTNAME, 127.0.0.1).
+    #[arg(long)]
+    ros_ip: Option<String>,
+    /// B-scan topic (`sensor_msgs/Image`, one B-scan per message).
+    #[arg(long, default_value = "oct_b_scan")]
+    image_topic: String,
+    /// Use the CRTK names and types: `servo_cv` (TwistStamped) for commands,
+    /// `measured_cp` (PoseStamped) for the pose.
+    #[arg(long)]
+    crtk: bool,
+    /// Robot pose topic (default: /eye_robot/FrameEE, `geometry_msgs/Transform`
+    /// in mm; with --crtk: measured_cp).
+    #[arg(long)]
+    pose_topic: Option<String>,
+    /// Tip velocity topic (default: /eyerobot2/desiredTipVelocities,
+    /// `geometry_msgs/Vector3` in mm/s; with --crtk: servo_cv).
+    #[arg(long)]
+    velocity_topic: Option<String>,
+    /// Robot z = z_sign x OCT depth (-1: the robot's +Z points away from the eye).
+    #[arg(long, default_value_t = -1.0, allow_hyphen_values = true)]
+    z_sign: f64,
+    /// Keep trying to reach the master this long (s).
+    #[arg(long, default_value_t = 30.0)]
+    connect_timeout: f64,
+}
+
+impl RosOpts {
+    fn master(&self) -> String {
+        self.master_uri
+            .clone()
+            .or_else(|| std::env::var("ROS_MASTER_URI").ok())
+            .unwrap_or_else(|| "http://localhost:11311/".into())
+    }
+    fn host(&self) -> String {
+        self.ros_ip
+            .clone()
+            .or_else(|| std::env::var("ROS_IP").ok())
+            .or_else(|| std::env::var("ROS_HOSTNAME").ok())
+            .unwrap_or_else(|| "127.0.0.1".into())
+    }
+    fn pose_topic(&self) -> String {
+        self.pose_topic.clone().unwrap_or_else(|| {
+            if self.crtk {
+                "measured_cp".into()
+            } else {
+                "/eye_robot/FrameEE".into()
+            }
+        })
+    }
+    fn velocity_topic(&self) -> String {
+        self.velocity_topic.clone().unwrap_or_else(|| {
+            if self.crtk {
+                "servo_cv".into()
+            } else {
+                "/eyerobot2/desiredTipVelocities".into()
+            }
+        })
+    }
+    fn check(&self) -> Result<()> {
+        if self.z_sign != 1.0 && self.z_sign != -1.0 {
+            return Err(user(format!(
+                "--z-sign must be 1 or -1, got {}",
+                self.z_sign
+            )));
+        }
+        if !(self.connect_timeout.is_finite() && self.connect_timeout >= 0.0) {
+            return Err(user(
+                "--connect-timeout must be a non-negative number of seconds",
+            ));
+        }
+        Ok(())
+    }
+    /// Connects, retrying while the master is not up.
+    fn connect(&self, name: &str) -> Result<Node> {
+        let mut o = NodeOptions::new(&self.master(), name);
+        o.host = self.host();
+        let t0 = Instant::now();
+        let mut said = false;
+        loop {
+            match Node::new(o.clone()) {
+                Ok(n) => return Ok(n),
+                Err(e @ RosError::MasterUnreachable { .. })
+                    if t0.elapsed().as_secs_f64() < self.connect_timeout
+                        && !SHUTDOWN.load(Ordering::SeqCst) =>
+                {
+                    if !said {
+                        eprintln!(
+                            "{name}: {e}; retrying for up to {:.0} s",
+                            self.connect_timeout
+                        );
+                        said = true;
+                    }
+                    std::thread::sleep(Duration::from_millis(500));
+                }
+                Err(e) => return Err(user(e)),
+            }
+        }
+    }
+}
+
+/// Publishes tip velocities in the authors' or the CRTK form.
+enum VelocityOut {
+    Authors(Publisher<Vector3>),
+    Crtk(Publisher<TwistStamped>, u32),
+}
+
+impl VelocityOut {
+    fn new(node: &Node, o: &RosOpts) -> Result<Self> {
+        let topic = o.velocity_topic();
+        Ok(if o.crtk {
+            VelocityOut::Crtk(node.advertise(&topic, false).map_err(user)?, 0)
+        } else {
+            VelocityOut::Authors(node.advertise(&topic, false).map_err(user)?)
+        })
+    }
+    /// Sends `v` (OCT frame) in the robot frame.
+    fn send(&mut self, v: TipVelocity, z_sign: f64, stamp_s: f64) {
+        let v = if v.is_finite() { v } else { TipVelocity::ZERO };
+        let lin = Vector3 {
+            x: v.vx_mm_per_s,
+            y: 0.0,
+            z: z_sign * v.vz_mm_per_s,
+        };
+        match self {
+            VelocityOut::Authors(p) => p.publish(&lin),
+            VelocityOut::Crtk(p, seq) => {
+                *seq = seq.wrapping_add(1);
+                p.publish(&TwistStamped {
+                    header: Header {
+                        seq: *seq,
+                        stamp: Time::from_s(stamp_s),
+                        frame_id: String::new(),
+                    },
+                    linear: lin,
+                    angular: Vector3::default(),
+                })
+            }
+        }
+    }
+    /// Zero velocity, several times: a single stop can be lost (authors).
+    fn stop(&mut self, stamp_s: f64) {
+        for _ in 0..5 {
+            self.send(TipVelocity::ZERO, 1.0, stamp_s);
+            std::thread::sleep(Duration::from_millis(20));
+        }
+    }
+}
+
+/// Receives tip velocities in either form (the twin's robot side).
+enum VelocityIn {
+    Authors(Subscriber<Vector3>),
+    Crtk(Subscriber<TwistStamped>),
+}
+
+impl VelocityIn {
+    fn try_recv(&self) -> Option<Result<Vector3, RosError>> {
+        match self {
+            VelocityIn::Authors(s) => s.try_recv(),
+            VelocityIn::Crtk(s) => s.try_recv().map(|r| r.map(|m| m.linear)),
+        }
+    }
+}
+
+/// Receives the robot pose in either form: (x, y, z) in mm.
+enum PoseIn {
+    Authors(Subscriber<Transform>),
+    Crtk(Subscriber<PoseStamped>),
+}
+
+impl PoseIn {
+    fn try_recv(&self) -> Option<Result<Vector3, RosError>> {
+        match self {
+            PoseIn::Authors(s) => s.try_recv().map(|r| r.map(|m| m.translation)),
+            PoseIn::Crtk(s) => s.try_recv().map(|r| r.map(|m| m.position)),
+        }
+    }
+}
+
+/// Publishes the robot pose in either form.
+enum PoseOut {
+    Authors(Publisher<Transform>),
+    Crtk(Publisher<PoseStamped>, u32),
+}
+
+impl PoseOut {
+    fn send(&mut self, p_mm: Vector3, stamp_s: f64) {
+        match self {
+            PoseOut::Authors(p) => p.publish(&Transform {
+                translation: p_mm,
+                rotation: Quaternion::default(),
+            }),
+            PoseOut::Crtk(p, seq) => {
+                *seq = seq.wrapping_add(1);
+                p.publish(&PoseStamped {
+                    header: Header {
+                        seq: *seq,
+                        stamp: Time::from_s(stamp_s),
+                        frame_id: String::new(),
+                    },
+                    position: p_mm,
+                    orientation: Quaternion::default(),
+                })
+            }
+        }
+    }
+}
+
+/// Counts problems by reason and prints each reason the first few times.
+#[derive(Default)]
+struct Problems {
+    counts: BTreeMap<String, u64>,
+}
+
+impl Problems {
+    fn report(&mut self, who: &str, reason: &str, detail: &str) {
+        let n = self.counts.entry(reason.to_string()).or_insert(0);
+        *n += 1;
+        if *n <= 3 {
+            eprintln!("{who}: {reason}: {detail}");
+        } else if *n == 4 {
+            eprintln!("{who}: {reason}: (further ones counted, not printed)");
+        }
+    }
+}
+
+/// `mocomp node` arguments.
+#[derive(Args, Debug)]
+pub struct NodeArgs {
+    /// Experiment whose controller, supervisor, segmenter and task settings
+    /// the node uses (a preset or a TOML file; hold-distance tasks only).
+    #[arg(long, default_value = "paper-fig4a")]
+    config: String,
+    /// Controller (overrides the config).
+    #[arg(long, value_enum)]
+    controller: Option<CtrlArg>,
+    #[command(flatten)]
+    seg: SegOpts,
+    #[command(flatten)]
+    ros: RosOpts,
+    /// Node name.
+    #[arg(long, default_value = "/mocomp")]
+    name: String,
+    /// Prefix of the node's own state topics.
+    #[arg(long, default_value = "/mocomp")]
+    state_prefix: String,
+    /// Stop after this many seconds (default: run until SIGINT/SIGTERM).
+    #[arg(long)]
+    duration: Option<f64>,
+    /// Drop a partial B5-scan when consecutive B-scan stamps are further apart (s).
+    #[arg(long, default_value_t = 0.06)]
+    max_bscan_gap: f64,
+    /// A B5-scan older than this when complete is stale and ignored (s).
+    #[arg(long, default_value_t = 1.0)]
+    stale_after: f64,
+    /// A robot pose older than this is no pose (the supervisor holds) (s).
+    #[arg(long, default_value_t = 0.3)]
+    pose_timeout: f64,
+    /// Record everything to this MCAP file.
+    #[arg(long)]
+    record: Option<PathBuf>,
+    /// Write the node's statistics (latency, counts) as JSON here on exit.
+    #[arg(long)]
+    stats: Option<PathBuf>,
+}
+
+struct StatePubs {
+    ilm: Publisher<Float64>,
+    predicted: Publisher<Float64>,
+    distance: Publisher<Float64>,
+    depth: Publisher<Float64>,
+    supervisor: Publisher<RosString>,
+}
+
+fn fired_names(mask: u8) -> String {
+    let names: Vec<&str> = mocomp_control::Supervisor::reasons(mask)
+        .map(|r| r.name())
+        .collect();
+    if names.is_empty() {
+        "ok".into()
+    } else {
+        names.join(",")
+    }
+}
+
+fn percentile(v: &mut [f64], p: f64) -> f64 {
+    if v.is_empty() {
+        return f64::NAN;
+    }
+    v.sort_by(|a, b| a.total_cmp(b));
+    let i = ((v.len() - 1) as f64 * p).round() as usize;
+    v[i.min(v.len() - 1)]
+}
+
+/// `mocomp node`.
+pub fn node(a: &NodeArgs) -> Result<()> {
+    a.ros.check()?;
+    for (name, v) in [
+        ("--max-bscan-gap", a.max_bscan_gap),
+        ("--stale-after", a.stale_after),
+        ("--pose-timeout", a.pose_timeout),
+    ] {
+        if !(v.is_finite() && v > 0.0) {
+            return Err(user(format!("{name} must be a positive number of seconds")));
+        }
+    }
+    if let Some(d) = a.duration {
+        if !(d.is_finite() && d > 0.0) {
+            return Err(user("--duration must be a positive number of seconds"));
+        }
+    }
+    let mut cfg: ExperimentConfig = load_experiment(&a.config)?;
+    cfg.segmenter = crate::segmenter_config(&a.seg, cfg.segmenter.clone())?;
+    if let Some(c) = a.controller {
+        set_controller(&mut cfg, c);
+    }
+    cfg.validate().map_err(user)?;
+    if !matches!(cfg.task, TaskConfig::HoldDistance { .. }) {
+        return Err(user(
+            "the node runs hold-distance tasks (compensation); insertion and injection over ROS are not supported yet",
+        ));
+    }
+    if matches!(
+        cfg.segmenter,
+        mocomp_experiment::SegmenterConfig::Oracle { .. }
+    ) {
+        return Err(user(
+            "the oracle segmenter needs the twin's ground truth; over ROS use classical or unet",
+        ));
+    }
+    install_signal_handlers();
+    let g = cfg.twin.geometry;
+    let segmenter = segmenters().make(&cfg.segmenter, cfg.seed).map_err(user)?;
+    let mut perception = Perception::new(segmenter, &g, cfg.seed);
+    let controller = trial_controller(&cfg, cfg.seed).map_err(user)?;
+    let mut lp = CommandLoop::new(&cfg, controller, None).map_err(user)?;
+
+    let rn = a.ros.connect(&a.name)?;
+    let who = rn.name().to_string();
+    let images: Subscriber<Image> = rn.subscribe(&a.ros.image_topic, 64).map_err(user)?;
+    let poses = if a.ros.crtk {
+        PoseIn::Crtk(rn.subscribe(&a.ros.pose_topic(), 64).map_err(user)?)
+    } else {
+        PoseIn::Authors(rn.subscribe(&a.ros.pose_topic(), 64).map_err(user)?)
+    };
+    let mut vel = VelocityOut::new(&rn, &a.ros)?;
+    let p = |s: &str| format!("{}/{s}", a.state_prefix.trim_end_matches('/'));
+    let mut state = StatePubs {
+        ilm: rn.advertise(&p("ilm_depth_um"), false).map_err(user)?,
+        predicted: rn
+            .advertise(&p("retina_predicted_um"), false)
+            .map_err(user)?,
+        distance: rn.advertise(&p("tip_distance_um"), false).map_err(user)?,
+        depth: rn.advertise(&p("relative_depth"), false).map_err(user)?,
+        supervisor: rn.advertise(&p("supervisor"), true).map_err(user)?,
+    };
+    let mut recorder = match &a.record {
+        Some(path) => Some(
+            Recorder::create(
+                path,
+                &RunInfo {
+                    source: "node".into(),
+                    config_toml: cfg.to_toml(),
+                },
+            )
+            .map_err(user)?,
+        ),
+        None => None,
+    };
+    if let Some(r) = recorder.as_mut() {
+        r.record_trial(&TrialStart {
+            trial: 0,
+            seed: cfg.seed,
+            tool_axis: [0.0, 1.0],
+        })?;
+    }
+    eprintln!(
+        "{who}: B-scans on {}, pose on {}, velocities on {} ({} controller, {} segmenter)",
+        images.topic(),
+        a.ros.pose_topic(),
+        a.ros.velocity_topic(),
+        cfg.controller.kind_name(),
+        mocomp_experiment::runner::segmenter_name(&cfg.segmenter)
+    );
+
+    let t0 = wall_s();
+    let now = || wall_s() - t0;
+    let mut problems = Problems::default();
+    let mut robot: Option<TipPosition> = None;
+    let mut group: Vec<(f64, BScan)> = Vec::with_capacity(g.n_bscans);
+    let mut scan = B5Scan::allocate(&g, false);
+    let mut seq = 0u64;
+    let mut latencies_ms: Vec<f64> = Vec::new();
+    let mut scans_used = 0u64;
+    let mut commands = 0u64;
+    let mut fired: Vec<Fired> = Vec::new();
+    let mut last_mask = u8::MAX;
+    let result: Result<()> = (|| {
+        loop {
+            if SHUTDOWN.load(Ordering::SeqCst) {
+                eprintln!("{who}: signal received, stopping the robot");
+                return Ok(());
+            }
+            let t = now();
+            if a.duration.is_some_and(|d| t >= d) {
+                return Ok(());
+            }
+            while let Some(p) = poses.try_recv() {
+                match p {
+                    Ok(v) if v.x.is_finite() && v.z.is_finite() => {
+                        robot = Some(TipPosition {
+                            t_s: now(),
+                            x_um: v.x * 1000.0,
+                            z_um: a.ros.z_sign * v.z * 1000.0,
+                        })
+                    }
+                    Ok(_) => problems.report(&who, "non-finite pose", "ignored"),
+                    Err(e) => problems.report(&who, "undecodable pose", &e.to_string()),
+                }
+            }
+            let t = now();
+            let robot_now = robot.filter(|r| t - r.t_s <= a.pose_timeout);
+            if robot.is_some() && robot_now.is_none() {
+                problems.report(&who, "pose stopped arriving", "the supervisor holds");
+                robot = None;
+            }
+            if lp.engage_due(t) {
+                lp.engage(t, robot_now);
+                if let Some(r) = recorder.as_mut() {
+                    r.record_event(&LoopEvent::Engage {
+                        trial: 0,
+                        t_s: t,
+                        robot: robot_now,
+                    })?;
+                }
+            }
+            // B-scans: five in a row form a B5-scan.
+            if let Some(msg) = images.recv_timeout(Duration::from_millis(1)) {
+                let arrived = now();
+                let img = match msg {
+                    Ok(i) => i,
+                    Err(e) => {
+                        problems.report(&who, "undecodable image", &e.to_string());
+                        group.clear();
+                        continue;
+                    }
+                };
+                let b = match mocomp_record::image_to_bscan(&img) {
+                    Ok(b) if b.a_scans() == g.a_scans && b.rows() == g.rows => b,
+                    Ok(b) => {
+                        problems.report(
+                            &who,
+                            "wrong image size",
+                            &format!(
+                                "{} x {} pixels; a B-scan is {} A-scans wide and {} rows high; B5-scan dropped",
+                                b.a_scans(),
+                                b.rows(),
+                                g.a_scans,
+                                g.rows
+                            ),
+                        );
+                        group.clear();
+                        continue;
+                    }
+                    Err(e) => {
+                        problems.report(&who, "bad image", &format!("{e}; B5-scan dropped"));
+                        group.clear();
+                        continue;
+                    }
+                };
+                let stamp = img.header.stamp.as_s() - t0;
+                if let Some(&(last, _)) = group.last() {
+                    if !(stamp > last && stamp - last <= a.max_bscan_gap) {
+                        problems.report(
+                            &who,
+                            "B5-scan with a missing B-scan",
+                            &format!(
+                                "{} of {} B-scans, then a stamp {:+.3} s later; dropped",
+                                group.len(),
+                                g.n_bscans,
+                                stamp - last
+                            ),
+                        );
+                        group.clear();
+                    }
+                }
+                group.push((stamp, b));
+                if group.len() < g.n_bscans {
+                    continue;
+                }
+                for (i, (s, b)) in group.drain(..).enumerate() {
+                    scan.t_bscan_s[i] = s;
+                    scan.bscans[i] = b;
+                }
+                scan.seq = seq;
+                seq += 1;
+                scan.t_start_s = scan.t_bscan_s[0];
+                scan.t_end_s = scan.t_bscan_s[g.n_bscans - 1];
+                if arrived - scan.t_end_s > a.stale_after {
+                    problems.report(
+                        &who,
+                        "stale B5-scan",
+                        &format!("{:.3} s old when complete; ignored", arrived - scan.t_end_s),
+                    );
+                    continue;
+                }
+                if let Some(r) = recorder.as_mut() {
+                    r.record_scan(0, &scan)?;
+                }
+                let (m, _) = perception
+                    .measure(&scan, &mut |_| false)
+                    .map_err(|e| anyhow!(e))?;
+                let t = now();
+                let robot_now = robot.filter(|r| t - r.t_s <= a.pose_timeout);
+                let step = lp.on_scan(t, &m, robot_now, &mut |f| fired.push(f))?;
+                vel.send(step.command, a.ros.z_sign, wall_s());
+                latencies_ms.push((now() - arrived) * 1000.0);
+                scans_used += 1;
+                commands += 1;
+                let predicted = lp.controller().retina_prediction_um(t);
+                for (p, v) in [
+                    (&mut state.ilm, m.ilm_median_um),
+                    (&mut state.predicted, predicted),
+                    (&mut state.distance, m.tip_distance_um()),
+                    (&mut state.depth, m.relative_depth),
+                ] {
+                    p.publish(&Float64 {
+                        data: v.unwrap_or(f64::NAN),
+                    });
+                }
+                if let Some(r) = recorder.as_mut() {
+                    r.record_event(&LoopEvent::Scan {
+                        trial: 0,
+                        t_s: t,
+                        seq: m.seq,
+                        robot: robot_now,
+                        tampered: false,
+                        measurement: Box::new(m),
+                        command: step.command,
+                        predicted_um: predicted,
+                    })?;
+                }
+            }
+            let t = now();
+            if lp.tick_due(t) {
+                let robot_now = robot.filter(|r| t - r.t_s <= a.pose_timeout);
+                let v = lp.on_tick(t, robot_now, &mut |f| fired.push(f));
+                if let Some(v) = v {
+                    vel.send(v, a.ros.z_sign, wall_s());
+                    commands += 1;
+                }
+                if let Some(r) = recorder.as_mut() {
+                    r.record_event(&LoopEvent::Tick {
+                        trial: 0,
+                        t_s: t,
+                        robot: robot_now,
+                        command: v,
+                        predicted_um: lp.controller().retina_prediction_um(t),
+                    })?;
+                }
+            }
+            for f in fired.drain(..) {
+                eprintln!("{who}: supervisor: {} at t = {:.3} s", f.reason, f.t_s);
+                if let Some(r) = recorder.as_mut() {
+                    r.record_event(&LoopEvent::Supervisor {
+                        trial: 0,
+                        t_s: f.t_s,
+                        reason: f.reason.into(),
+                    })?;
+                }
+            }
+            if lp.fired() != last_mask {
+                last_mask = lp.fired();
+                state.supervisor.publish(&RosString {
+                    data: fired_names(last_mask),
+                });
+            }
+        }
+    })();
+    // Whatever happened: the safe state.
+    vel.stop(wall_s());
+    let finished = recorder.map(|r| r.finish());
+    let mut lat = latencies_ms.clone();
+    let (p50, p99) = (percentile(&mut lat, 0.5), percentile(&mut lat, 0.99));
+    eprintln!(
+        "{who}: {scans_used} B5-scans, {commands} commands; latency last B-scan -> command p50 {p50:.2} ms, p99 {p99:.2} ms; problems {:?}",
+        problems.counts
+    );
+    if let Some(path) = &a.stats {
+        let s = serde_json::json!({
+            "scans": scans_used,
+            "commands": commands,
+            "latency_ms_p50": p50,
+            "latency_ms_p99": p99,
+            "latency_ms": latencies_ms,
+            "problems": problems.counts,
+            "supervisor": lp.supervisor().map(|s| s.counts().map(|(r, n)| (r.name().to_string(), n)).collect::<BTreeMap<_, _>>()),
+        });
+        std::fs::write(path, serde_json::to_string_pretty(&s)? + "\n")
+            .with_context(|| format!("cannot write {}", path.display()))?;
+    }
+    rn.shutdown();
+    if let Some(f) = finished {
+        f?;
+    }
+    result
+}
+
+/// `mocomp twin-node` arguments.
+#[derive(Args, Debug)]
+pub struct TwinNodeArgs {
+    /// Experiment whose eye, motion and twin settings to simulate (a preset
+    /// or a TOML file).
+    #[arg(default_value = "paper-fig4a")]
+    experiment: String,
+    #[arg(long)]
+    seed: Option<u64>,
+    #[command(flatten)]
+    ros: RosOpts,
+    /// Node name.
+    #[arg(long, default_value = "/mocomp_twin")]
+    name: String,
+    /// Stop after this many seconds of twin time (default: until SIGINT/SIGTERM).
+    #[arg(long)]
+    duration: Option<f64>,
+    /// The robot publishes its pose at this rate (Hz).
+    #[arg(long, default_value_t = 100.0)]
+    pose_rate: f64,
+    /// The robot stops if no command arrives for this long (s); 0: never.
+    #[arg(long, default_value_t = 0.5)]
+    command_timeout: f64,
+    /// Record the published scans, the commands received and the truth.
+    #[arg(long)]
+    record: Option<PathBuf>,
+    /// Write the twin's ground-truth figures as JSON here on exit.
+    #[arg(long)]
+    stats: Option<PathBuf>,
+}
+
+/// `mocomp twin-node`.
+pub fn twin_node(a: &TwinNodeArgs) -> Result<()> {
+    a.ros.check()?;
+    if !(a.pose_rate.is_finite() && a.pose_rate > 0.0 && a.pose_rate <= 1000.0) {
+        return Err(user("--pose-rate must be in (0, 1000] Hz"));
+    }
+    if !(a.command_timeout.is_finite() && a.command_timeout >= 0.0) {
+        return Err(user(
+            "--command-timeout must be a non-negative number of seconds",
+        ));
+    }
+    let mut cfg = load_experiment(&a.experiment)?;
+    if let Some(s) = a.seed {
+        cfg.seed = s;
+    }
+    cfg.validate().map_err(user)?;
+    let duration = a.duration.unwrap_or(f64::INFINITY);
+    if duration.is_nan() || duration <= 0.0 {
+        return Err(user("--duration must be a positive number of seconds"));
+    }
+    install_signal_handlers();
+    let seed = cfg.seed;
+    let horizon = if duration.is_finite() {
+        duration
+    } else {
+        3600.0
+    };
+    let motion = Motion::new(&cfg.motion, seed, horizon + 1.0).map_err(user)?;
+    let mut twin = Twin::new(&cfg.twin, motion, seed, true).map_err(user)?;
+    let g = *twin.geometry();
+    // The same start as an in-process run of this seed.
+    let mut rng = Rng::derive(seed, "task");
+    let (lo, hi) = match &cfg.task {
+        TaskConfig::HoldDistance {
+            start_height_um, ..
+        }
+        | TaskConfig::Injection {
+            start_height_um, ..
+        } => (start_height_um[0], start_height_um[1]),
+    };
+    twin.place_tip_above_ilm(rng.range(lo, hi));
+
+    let rn = a.ros.connect(&a.name)?;
+    let who = rn.name().to_string();
+    let mut images: Publisher<Image> = rn.advertise(&a.ros.image_topic, false).map_err(user)?;
+    let mut pose = if a.ros.crtk {
+        PoseOut::Crtk(rn.advertise(&a.ros.pose_topic(), false).map_err(user)?, 0)
+    } else {
+        PoseOut::Authors(rn.advertise(&a.ros.pose_topic(), false).map_err(user)?)
+    };
+    let vel = if a.ros.crtk {
+        VelocityIn::Crtk(rn.subscribe(&a.ros.velocity_topic(), 256).map_err(user)?)
+    } else {
+        VelocityIn::Authors(rn.subscribe(&a.ros.velocity_topic(), 256).map_err(user)?)
+    };
+    let mut recorder = match &a.record {
+        Some(path) => Some(
+            Recorder::create(
+                path,
+                &RunInfo {
+                    source: "twin-node".into(),
+                    config_toml: cfg.to_toml(),
+                },
+            )
+            .map_err(user)?,
+        ),
+        None => None,
+    };
+    if let Some(r) = recorder.as_mut() {
+        let ax = twin.tool_axis();
+        r.record_trial(&TrialStart {
+            trial: 0,
+            seed,
+            tool_axis: [ax.0, ax.1],
+        })?;
+    }
+    eprintln!(
+        "{who}: OCT on {}, robot pose on {}, commands from {} (seed {seed})",
+        images.topic(),
+        a.ros.pose_topic(),
+        a.ros.velocity_topic()
+    );
+    let t0 = wall_s();
+    let mut scan = B5Scan::allocate(&g, true);
+    let mut row_major = Vec::new();
+    let mut next_pose_s = 0.0;
+    let mut last_cmd_s = f64::NEG_INFINITY;
+    let mut last_cmd = TipVelocity::ZERO;
+    let mut stopped_by_watchdog = false;
+    let mut received = 0u64;
+    let mut problems = Problems::default();
+    let mut engaged_at: Option<(f64, f64)> = None;
+    // (t, distance error) from the first non-zero command on.
+    let mut errors: Vec<(f64, f64)> = Vec::new();
+    let mut last_nonzero_s = f64::NEG_INFINITY;
+    let mut scans = 0u64;
+    let mut next_sample_s = 0.0;
+    let result: Result<()> = (|| loop {
+        let t = wall_s() - t0;
+        if SHUTDOWN.load(Ordering::SeqCst) || t >= duration {
+            return Ok(());
+        }
+        twin.advance_to(t);
+        while let Some(m) = vel.try_recv() {
+            match m {
+                Ok(v) if v.x.is_finite() && v.z.is_finite() => {
+                    let cmd = TipVelocity {
+                        vx_mm_per_s: v.x,
+                        vz_mm_per_s: a.ros.z_sign * v.z,
+                    };
+                    twin.command(t, cmd).map_err(|e| anyhow!(e.to_string()))?;
+                    received += 1;
+                    last_cmd_s = t;
+                    last_cmd = cmd;
+                    stopped_by_watchdog = false;
+                    if cmd != TipVelocity::ZERO {
+                        last_nonzero_s = t;
+                        if engaged_at.is_none() {
+                            engaged_at = Some((t, twin.truth().distance_um()));
+                        }
+                    }
+                }
+                Ok(_) => problems.report(&who, "non-finite command", "robot stopped"),
+                Err(e) => problems.report(&who, "undecodable command", &e.to_string()),
+            }
+        }
+        if a.command_timeout > 0.0
+            && !stopped_by_watchdog
+            && last_cmd != TipVelocity::ZERO
+            && t - last_cmd_s > a.command_timeout
+        {
+            problems.report(
+                &who,
+                "command timeout",
+                "no command for too long; robot stopped",
+            );
+            twin.command(t, TipVelocity::ZERO)
+                .map_err(|e| anyhow!(e.to_string()))?;
+            stopped_by_watchdog = true;
+            last_cmd = TipVelocity::ZERO;
+        }
+        if twin
+            .poll_scan(t, &mut scan)
+            .map_err(|e| anyhow!(e.to_string()))?
+        {
+            scans += 1;
+            for (b, img) in scan.bscans.iter().enumerate() {
+                img.to_row_major(&mut row_major);
+                images.publish(&Image {
+                    header: Header {
+                        seq: (scan.seq * g.n_bscans as u64 + b as u64) as u32,
+                        stamp: Time::from_s(t0 + scan.t_bscan_s[b]),
+                        frame_id: "oct".into(),
+                    },
+                    height: g.rows as u32,
+                    width: g.a_scans as u32,
+                    encoding: "mono8".into(),
+                    is_bigendian: 0,
+                    step: g.a_scans as u32,
+                    data: std::mem::take(&mut row_major),
+                });
+            }
+            if let Some(r) = recorder.as_mut() {
+                r.record_scan(0, &scan)?;
+            }
+        }
+        if t >= next_pose_s {
+            next_pose_s = t + 1.0 / a.pose_rate;
+            if let Some(p) = twin.measured(t) {
+                pose.send(
+                    Vector3 {
+                        x: p.x_um / 1000.0,
+                        y: 0.0,
+                        z: a.ros.z_sign * p.z_um / 1000.0,
+                    },
+                    t0 + p.t_s,
+                );
+            }
+        }
+        if t >= next_sample_s {
+            next_sample_s = t + 0.01;
+            let truth = twin.truth();
+            if let Some((_, d0)) = engaged_at {
+                errors.push((t, truth.distance_um() - d0));
+            }
+        }
+        std::thread::sleep(Duration::from_millis(1));
+    })();
+    let finished = recorder.map(|r| r.finish());
+    // Errors while the robot was being driven: from the first to the last
+    // non-zero command (after that the node has stopped the robot, and the
+    // retina moving away from a still needle is not a tracking error).
+    let (mut max_abs, mut sum_sq, mut n_err) = (0.0f64, 0.0f64, 0u64);
+    for &(_, e) in errors.iter().filter(|(t, _)| *t <= last_nonzero_s) {
+        max_abs = max_abs.max(e.abs());
+        sum_sq += e * e;
+        n_err += 1;
+    }
+    let rms = if n_err > 0 {
+        (sum_sq / n_err as f64).sqrt()
+    } else {
+        f64::NAN
+    };
+    eprintln!(
+        "{who}: {scans} B5-scans published, {received} commands received, last {:+.4} mm/s; distance error while driven: max {max_abs:.1} um, RMS {rms:.1} um; problems {:?}",
+        last_cmd.vz_mm_per_s, problems.counts
+    );
+    if let Some(path) = &a.stats {
+        let s = serde_json::json!({
+            "scans": scans,
+            "commands_received": received,
+            "last_command_mm_per_s": [last_cmd.vx_mm_per_s, last_cmd.vz_mm_per_s],
+            "engaged_at_s": engaged_at.map(|e| e.0),
+            "driven_s": engaged_at.map(|e| last_nonzero_s - e.0),
+            "max_abs_error_um": max_abs,
+            "rms_error_um": rms,
+            "stopped_by_watchdog": stopped_by_watchdog,
+            "problems": problems.counts,
+        });
+        std::fs::write(path, serde_json::to_string_pretty(&s)? + "\n")
+            .with_context(|| format!("cannot write {}", path.display()))?;
+    }
+    rn.shutdown();
+    if let Some(f) = finished {
+        f?;
+    }
+    result
+}

@@ -1,0 +1,190 @@
+//! Replay: the recorded scans and loop calls go through a fresh pipeline
+//! (possibly with another segmenter or controller) and its commands are
+//! compared with the recorded ones. With the recorded settings the commands
+//! are reproduced exactly.
+
+use crate::config::ExperimentConfig;
+use crate::pipeline::{CommandLoop, LoopEvent, Perception, TrialStart};
+use crate::runner::{make_insertion, trial_controller, SegmenterFactory};
+use crate::ExperimentError;
+use mocomp_core::{B5Scan, ScanGeometry, TipVelocity};
+use mocomp_perception::ScanMeasurement;
+use std::collections::VecDeque;
+
+/// How the replayed commands compare with the recorded ones.
+#[derive(Debug, Clone, PartialEq, Default, serde::Serialize)]
+pub struct ReplayReport {
+    pub trials: usize,
+    pub scans: usize,
+    /// Commands compared (scan and tick events that sent one).
+    pub commands: usize,
+    /// Bit-identical commands.
+    pub identical: usize,
+    /// Largest |replayed - recorded| Z velocity (mm/s).
+    pub max_abs_diff_mm_per_s: f64,
+    pub rms_diff_mm_per_s: f64,
+    /// Scans whose replayed median ILM differs from the recorded one.
+    pub measurements_differing: usize,
+    /// Tampered (fault-injected) scans, whose recorded measurement was reused.
+    pub tampered_reused: usize,
+    /// First differing command: (t_s, recorded, replayed) Z velocity.
+    pub first_difference: Option<(f64, f64, f64)>,
+    #[serde(skip)]
+    sum_sq: f64,
+}
+
+struct TrialState {
+    trial: usize,
+    perception: Perception,
+    lp: CommandLoop,
+    /// Measurements of scans not yet handed to the loop (FIFO, as the
+    /// runner's pipeline stage).
+    measured: VecDeque<ScanMeasurement>,
+}
+
+/// Feeds recorded items through a fresh pipeline.
+pub struct Replayer<'a> {
+    cfg: ExperimentConfig,
+    segmenters: &'a dyn SegmenterFactory,
+    geometry: ScanGeometry,
+    state: Option<TrialState>,
+    pub report: ReplayReport,
+}
+
+impl<'a> Replayer<'a> {
+    /// A replayer running `cfg`'s pipeline (the recorded config, possibly
+    /// with another segmenter or controller).
+    pub fn new(
+        cfg: &ExperimentConfig,
+        segmenters: &'a dyn SegmenterFactory,
+    ) -> Result<Self, ExperimentError> {
+        cfg.validate()?;
+        Ok(Replayer {
+            cfg: cfg.clone(),
+            segmenters,
+            geometry: cfg.twin.geometry,
+            state: None,
+            report: ReplayReport::default(),
+        })
+    }
+
+    /// A new trial: fresh perception and loop, seeded as recorded.
+    pub fn trial_start(&mut self, t: &TrialStart) -> Result<(), ExperimentError> {
+        let controller = trial_controller(&self.cfg, t.seed)?;
+        let insertion = make_insertion(&self.cfg, (t.tool_axis[0], t.tool_axis[1]))?;
+        let segmenter = self.segmenters.make(&self.cfg.segmenter, t.seed)?;
+        self.state = Some(TrialState {
+            trial: t.trial,
+            perception: Perception::new(segmenter, &self.geometry, t.seed),
+            lp: CommandLoop::new(&self.cfg, controller, insertion)?,
+            measured: VecDeque::new(),
+        });
+        self.report.trials += 1;
+        Ok(())
+    }
+
+    fn state(&mut self, trial: usize) -> Result<&mut TrialState, ExperimentError> {
+        match self.state.as_mut() {
+            Some(s) if s.trial == trial => Ok(s),
+            _ => Err(ExperimentError::Runtime(format!(
+                "recording: data of trial {trial} before its trial start"
+            ))),
+        }
+    }
+
+    /// A recorded B5-scan entered the pipeline: measure it now, as the
+    /// runner did (the needle fit's random draws stay in step).
+    pub fn scan(&mut self, trial: usize, scan: &B5Scan) -> Result<(), ExperimentError> {
+        scan.check(&self.geometry)
+            .map_err(|e| ExperimentError::Runtime(format!("recorded scan {}: {e}", scan.seq)))?;
+        let st = self.state(trial)?;
+        let (m, _) = st.perception.measure(scan, &mut |_| false)?;
+        st.measured.push_back(m);
+        self.report.scans += 1;
+        Ok(())
+    }
+
+    fn compare(&mut self, t_s: f64, recorded: Option<TipVelocity>, replayed: Option<TipVelocity>) {
+        let (Some(a), Some(b)) = (recorded, replayed) else {
+            if recorded.is_some() != replayed.is_some() {
+                self.report.commands += 1;
+                self.report.first_difference.get_or_insert((
+                    t_s,
+                    recorded.map_or(f64::NAN, |v| v.vz_mm_per_s),
+                    replayed.map_or(f64::NAN, |v| v.vz_mm_per_s),
+                ));
+            }
+            return;
+        };
+        self.report.commands += 1;
+        let d = (b.vz_mm_per_s - a.vz_mm_per_s)
+            .abs()
+            .max((b.vx_mm_per_s - a.vx_mm_per_s).abs());
+        if a == b {
+            self.report.identical += 1;
+        } else {
+            self.report
+                .first_difference
+                .get_or_insert((t_s, a.vz_mm_per_s, b.vz_mm_per_s));
+        }
+        let d = if d.is_finite() { d } else { f64::INFINITY };
+        self.report.max_abs_diff_mm_per_s = self.report.max_abs_diff_mm_per_s.max(d);
+        self.report.sum_sq += d * d;
+        self.report.rms_diff_mm_per_s = (self.report.sum_sq / self.report.commands as f64).sqrt();
+    }
+
+    /// Re-issues one recorded loop call and compares its command.
+    pub fn event(&mut self, e: &LoopEvent) -> Result<(), ExperimentError> {
+        match e {
+            LoopEvent::Engage { trial, t_s, robot } => {
+                self.state(*trial)?.lp.engage(*t_s, *robot);
+            }
+            LoopEvent::Scan {
+                trial,
+                t_s,
+                seq,
+                robot,
+                tampered,
+                measurement,
+                command,
+                ..
+            } => {
+                let st = self.state(*trial)?;
+                let mut m = st.measured.pop_front().ok_or_else(|| {
+                    ExperimentError::Runtime(format!(
+                        "recording: scan {seq} reached the controller but was never recorded"
+                    ))
+                })?;
+                let mut reused = false;
+                if *tampered {
+                    m = **measurement;
+                    reused = true;
+                }
+                let differs = m.ilm_median_um != measurement.ilm_median_um;
+                let step = st.lp.on_scan(*t_s, &m, *robot, &mut |_| {})?;
+                self.report.tampered_reused += reused as usize;
+                self.report.measurements_differing += differs as usize;
+                self.compare(*t_s, Some(*command), Some(step.command));
+            }
+            LoopEvent::Tick {
+                trial,
+                t_s,
+                robot,
+                command,
+                ..
+            } => {
+                let st = self.state(*trial)?;
+                let v = st.lp.on_tick(*t_s, *robot, &mut |_| {});
+                self.compare(*t_s, *command, v);
+            }
+            LoopEvent::EndStep { trial, t_s, .. } => {
+                self.state(*trial)?.lp.end_step(*t_s);
+            }
+            LoopEvent::EndInjection { trial, t_s } => {
+                self.state(*trial)?.lp.end_injection(*t_s);
+            }
+            LoopEvent::Supervisor { .. } => {}
+        }
+        Ok(())
+    }
+}

@@ -1,0 +1,640 @@
+//! MCAP recordings of closed-loop runs, and their reading for replay.
+//!
+//! A recording holds, in the order things happened:
+//! - `/oct_b_scan`: every B-scan that entered the pipeline (`sensor_msgs/Image`,
+//!   mono8, 1024 rows x 1000 A-scans, stamp = the B-scan's acquisition time);
+//! - `/mocomp/b5scan` (JSON): which five images form a B5-scan, its times;
+//! - `/mocomp/loop` (JSON): every call of the command loop (trial starts,
+//!   engagement, processed scans with their measurement, ticks, phase ends,
+//!   supervisor interventions), with the robot reading it got and the
+//!   command it answered — what replay re-issues;
+//! - `/mocomp/measurement` (JSON): per scan the median ILM, tip distance,
+//!   relative depth, coverage and the predicted retinal displacement;
+//! - `/mocomp/command` (`geometry_msgs/Vector3`, mm/s) and `/mocomp/robot`
+//!   (`geometry_msgs/PoseStamped`, mm): commands and robot readings in the
+//!   OCT frame (x along the fast scan axis, z = depth, **downward positive**);
+//! - `/mocomp/supervisor` (JSON): interventions with their reason;
+//! - `/mocomp/truth` (JSON): the twin's ground truth, when a twin ran.
+//!
+//! The configuration that ran is a metadata record (`mocomp`). Schemas are
+//! ROS 1 message definitions (`ros1msg`) or a JSON schema, so Foxglove and
+//! the `mcap` CLI decode every channel.
+//!
+//! Crash safety: the chunk is closed and flushed to the OS after every
+//! B5-scan, so a killed process loses at most the scan in flight; [`open`]
+//! reads a cut file up to its last complete chunk and says so.
+
+use mcap::records::{MessageHeader, Metadata, Record};
+use mcap::WriteOptions;
+use mocomp_core::{B5Scan, BScan, TipPosition, TipVelocity};
+use mocomp_experiment::pipeline::{LoopEvent, LoopObserver, TrialStart};
+use mocomp_experiment::{ExperimentError, Sample};
+use mocomp_ros::msg::{Header, Image, PoseStamped, Quaternion, Time, Vector3};
+use mocomp_ros::RosMessage;
+use serde::{Deserialize, Serialize};
+use std::collections::BTreeMap;
+use std::fs::File;
+use std::io::BufWriter;
+use std::path::{Path, PathBuf};
+
+/// Errors of recording and reading.
+#[derive(Debug, thiserror::Error)]
+pub enum RecordError {
+    #[error("cannot write recording {path}: {what}")]
+    Write { path: PathBuf, what: String },
+    #[error("cannot read recording {path}: {what}")]
+    Read { path: PathBuf, what: String },
+}
+
+/// Topic names.
+pub mod topics {
+    pub const IMAGE: &str = "/oct_b_scan";
+    pub const B5SCAN: &str = "/mocomp/b5scan";
+    pub const LOOP: &str = "/mocomp/loop";
+    pub const MEASUREMENT: &str = "/mocomp/measurement";
+    pub const COMMAND: &str = "/mocomp/command";
+    pub const ROBOT: &str = "/mocomp/robot";
+    pub const SUPERVISOR: &str = "/mocomp/supervisor";
+    pub const TRUTH: &str = "/mocomp/truth";
+}
+
+/// What the recording's metadata says about the run.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct RunInfo {
+    /// `twin` (in-process run), `node` (live over ROS).
+    pub source: String,
+    /// The resolved experiment configuration (TOML).
+    pub config_toml: String,
+}
+
+/// One record of `/mocomp/b5scan`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+struct B5Record {
+    trial: usize,
+    seq: u64,
+    t_start_s: f64,
+    t_end_s: f64,
+    t_bscan_s: Vec<f64>,
+}
+
+/// A compact per-scan summary for viewers.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+struct MeasurementRecord {
+    trial: usize,
+    seq: u64,
+    t_s: f64,
+    ilm_median_um: Option<f64>,
+    ilm_coverage: f64,
+    rpe_coverage: f64,
+    needle_points: usize,
+    tip_distance_um: Option<f64>,
+    relative_depth: Option<f64>,
+    command_mm_per_s: f64,
+    predicted_retina_um: Option<f64>,
+}
+
+const JSON_SCHEMA: &[u8] = br#"{"type":"object"}"#;
+
+struct Channels {
+    image: u16,
+    b5: u16,
+    lp: u16,
+    meas: u16,
+    command: u16,
+    robot: u16,
+    supervisor: u16,
+    truth: u16,
+}
+
+/// Writes a recording; also a [`LoopObserver`], so a run records itself.
+pub struct Recorder {
+    path: PathBuf,
+    w: Option<mcap::Writer<BufWriter<File>>>,
+    ch: Channels,
+    seq: u32,
+    buf: Vec<u8>,
+    row_major: Vec<u8>,
+    /// Time origin added to twin times (ns), 0 for the twin.
+    messages: u64,
+}
+
+fn t_ns(t_s: f64) -> u64 {
+    Time::from_s(t_s).as_ns()
+}
+
+impl Recorder {
+    /// Creates `path` (replacing it) and writes the run's metadata.
+    pub fn create(path: &Path, info: &RunInfo) -> Result<Recorder, RecordError> {
+        let err = |e: &dyn std::fmt::Display| RecordError::Write {
+            path: path.to_path_buf(),
+            what: e.to_string(),
+        };
+        let file = File::create(path).map_err(|e| err(&e))?;
+        let mut w = WriteOptions::new()
+            .compression(None)
+            .profile("ros1")
+            .library(concat!("mocomp ", env!("CARGO_PKG_VERSION")))
+            // Chunks are cut after every B5-scan (see `scan`), not by size.
+            .chunk_size(None)
+            .create(BufWriter::new(file))
+            .map_err(|e| err(&e))?;
+        let mut md = BTreeMap::new();
+        md.insert("source".to_string(), info.source.clone());
+        md.insert("config_toml".to_string(), info.config_toml.clone());
+        w.write_metadata(&Metadata {
+            name: "mocomp".into(),
+            metadata: md,
+        })
+        .map_err(|e| err(&e))?;
+        let ros = |w: &mut mcap::Writer<_>, name: &str, def: &str| {
+            w.add_schema(name, "ros1msg", def.as_bytes())
+        };
+        let img_s = ros(&mut w, Image::TYPE, Image::DEFINITION).map_err(|e| err(&e))?;
+        let v3_s = ros(&mut w, Vector3::TYPE, Vector3::DEFINITION).map_err(|e| err(&e))?;
+        let pose_s =
+            ros(&mut w, PoseStamped::TYPE, PoseStamped::DEFINITION).map_err(|e| err(&e))?;
+        let none = BTreeMap::new();
+        let json = |w: &mut mcap::Writer<_>, name: &str, topic: &str| {
+            let s = w.add_schema(name, "jsonschema", JSON_SCHEMA)?;
+            w.add_channel(s, topic, "json", &none)
+        };
+        let ch = Channels {
+            image: w
+                .add_channel(img_s, topics::IMAGE, "ros1", &none)
+                .map_err(|e| err(&e))?,
+            command: w
+                .add_channel(v3_s, topics::COMMAND, "ros1", &none)
+                .map_err(|e| err(&e))?,
+            robot: w
+                .add_channel(pose_s, topics::ROBOT, "ros1", &none)
+                .map_err(|e| err(&e))?,
+            b5: json(&mut w, "mocomp/B5Scan", topics::B5SCAN).map_err(|e| err(&e))?,
+            lp: json(&mut w, "mocomp/LoopEvent", topics::LOOP).map_err(|e| err(&e))?,
+            meas: json(&mut w, "mocomp/Measurement", topics::MEASUREMENT).map_err(|e| err(&e))?,
+            supervisor: json(&mut w, "mocomp/Supervisor", topics::SUPERVISOR)
+                .map_err(|e| err(&e))?,
+            truth: json(&mut w, "mocomp/Truth", topics::TRUTH).map_err(|e| err(&e))?,
+        };
+        w.flush().map_err(|e| err(&e))?;
+        Ok(Recorder {
+            path: path.to_path_buf(),
+            w: Some(w),
+            ch,
+            seq: 0,
+            buf: Vec::new(),
+            row_major: Vec::new(),
+            messages: 0,
+        })
+    }
+
+    fn err(&self, e: &dyn std::fmt::Display) -> RecordError {
+        RecordError::Write {
+            path: self.path.clone(),
+            what: e.to_string(),
+        }
+    }
+
+    fn write(&mut self, channel: u16, t_s: f64, data: &[u8]) -> Result<(), RecordError> {
+        self.seq = self.seq.wrapping_add(1);
+        let h = MessageHeader {
+            channel_id: channel,
+            sequence: self.seq,
+            log_time: t_ns(t_s),
+            publish_time: t_ns(t_s),
+        };
+        let r = match self.w.as_mut() {
+            Some(w) => w
+                .write_to_known_channel(&h, data)
+                .map_err(|e| e.to_string()),
+            None => Err("already finished".into()),
+        };
+        r.map_err(|e| self.err(&e))?;
+        self.messages += 1;
+        Ok(())
+    }
+
+    fn write_json<T: Serialize>(
+        &mut self,
+        channel: u16,
+        t_s: f64,
+        v: &T,
+    ) -> Result<(), RecordError> {
+        let data = serde_json::to_vec(v).map_err(|e| self.err(&e))?;
+        self.write(channel, t_s, &data)
+    }
+
+    /// Records one B5-scan (five images and their grouping), then closes the
+    /// chunk so that everything so far survives a crash.
+    pub fn record_scan(&mut self, trial: usize, scan: &B5Scan) -> Result<(), RecordError> {
+        for (b, img) in scan.bscans.iter().enumerate() {
+            let t = scan.t_bscan_s.get(b).copied().unwrap_or(scan.t_start_s);
+            img.to_row_major(&mut self.row_major);
+            let msg = Image {
+                header: Header {
+                    seq: (scan.seq * scan.bscans.len() as u64 + b as u64) as u32,
+                    stamp: Time::from_s(t),
+                    frame_id: "oct".into(),
+                },
+                height: img.rows() as u32,
+                width: img.a_scans() as u32,
+                encoding: "mono8".into(),
+                is_bigendian: 0,
+                step: img.a_scans() as u32,
+                data: std::mem::take(&mut self.row_major),
+            };
+            self.buf.clear();
+            msg.encode(&mut self.buf);
+            self.row_major = msg.data;
+            let data = std::mem::take(&mut self.buf);
+            let r = self.write(self.ch.image, t, &data);
+            self.buf = data;
+            r?;
+        }
+        let rec = B5Record {
+            trial,
+            seq: scan.seq,
+            t_start_s: scan.t_start_s,
+            t_end_s: scan.t_end_s,
+            t_bscan_s: scan.t_bscan_s.clone(),
+        };
+        self.write_json(self.ch.b5, scan.t_end_s, &rec)?;
+        self.flush()
+    }
+
+    /// Closes the current chunk and hands it to the OS.
+    pub fn flush(&mut self) -> Result<(), RecordError> {
+        let r = match self.w.as_mut() {
+            Some(w) => w.flush().map_err(|e| e.to_string()),
+            None => Ok(()),
+        };
+        r.map_err(|e| self.err(&e))
+    }
+
+    /// Records a loop event (and its command, robot reading, measurement).
+    pub fn record_event(&mut self, e: &LoopEvent) -> Result<(), RecordError> {
+        let t = e.t_s();
+        self.write_json(self.ch.lp, t, e)?;
+        if let LoopEvent::Supervisor { .. } = e {
+            self.write_json(self.ch.supervisor, t, e)?;
+        }
+        let robot = match e {
+            LoopEvent::Engage { robot, .. }
+            | LoopEvent::Scan { robot, .. }
+            | LoopEvent::Tick { robot, .. } => *robot,
+            _ => None,
+        };
+        if let Some(r) = robot {
+            self.write_pose(r)?;
+        }
+        if let Some(v) = e.command() {
+            self.write_command(t, v)?;
+        }
+        if let LoopEvent::Scan {
+            trial,
+            seq,
+            measurement: m,
+            command,
+            predicted_um,
+            ..
+        } = e
+        {
+            let rec = MeasurementRecord {
+                trial: *trial,
+                seq: *seq,
+                t_s: t,
+                ilm_median_um: m.ilm_median_um,
+                ilm_coverage: m.ilm_coverage,
+                rpe_coverage: m.rpe_coverage,
+                needle_points: m.needle_points,
+                tip_distance_um: m.tip_distance_um(),
+                relative_depth: m.relative_depth,
+                command_mm_per_s: command.vz_mm_per_s,
+                predicted_retina_um: *predicted_um,
+            };
+            self.write_json(self.ch.meas, t, &rec)?;
+        }
+        Ok(())
+    }
+
+    fn write_pose(&mut self, r: TipPosition) -> Result<(), RecordError> {
+        let p = PoseStamped {
+            header: Header {
+                seq: 0,
+                stamp: Time::from_s(r.t_s),
+                frame_id: "oct".into(),
+            },
+            position: Vector3 {
+                x: r.x_um / 1000.0,
+                y: 0.0,
+                z: r.z_um / 1000.0,
+            },
+            orientation: Quaternion::default(),
+        };
+        let data = p.to_bytes();
+        self.write(self.ch.robot, r.t_s, &data)
+    }
+
+    fn write_command(&mut self, t_s: f64, v: TipVelocity) -> Result<(), RecordError> {
+        let data = Vector3 {
+            x: v.vx_mm_per_s,
+            y: 0.0,
+            z: v.vz_mm_per_s,
+        }
+        .to_bytes();
+        self.write(self.ch.command, t_s, &data)
+    }
+
+    /// Records the start of a trial.
+    pub fn record_trial(&mut self, t: &TrialStart) -> Result<(), RecordError> {
+        #[derive(Serialize)]
+        struct Wrapped<'a> {
+            event: &'static str,
+            #[serde(flatten)]
+            t: &'a TrialStart,
+        }
+        self.write_json(
+            self.ch.lp,
+            0.0,
+            &Wrapped {
+                event: "trial_start",
+                t,
+            },
+        )
+    }
+
+    /// Records a ground-truth sample of the twin.
+    pub fn record_truth(&mut self, s: &Sample) -> Result<(), RecordError> {
+        self.write_json(self.ch.truth, s.t_s, s)
+    }
+
+    /// Messages written so far.
+    pub fn messages(&self) -> u64 {
+        self.messages
+    }
+
+    /// Writes the summary and footer: the file is complete.
+    pub fn finish(mut self) -> Result<u64, RecordError> {
+        let r = match self.w.as_mut() {
+            Some(w) => w.finish().map(|_| ()).map_err(|e| e.to_string()),
+            None => Ok(()),
+        };
+        r.map_err(|e| self.err(&e))?;
+        if let Some(w) = self.w.take() {
+            let mut inner = w.into_inner();
+            std::io::Write::flush(&mut inner).map_err(|e| self.err(&e))?;
+        }
+        Ok(self.messages)
+    }
+}
+
+impl Drop for Recorder {
+    fn drop(&mut self) {
+        // An unfinished recorder (an error path) still hands what it has to
+        // the OS; the file then reads as cut short, never silently complete.
+        if let Some(w) = self.w.as_mut() {
+            let _ = w.flush();
+        }
+        if let Some(w) = self.w.take() {
+            std::mem::forget(w);
+        }
+    }
+}
+
+fn runtime(e: RecordError) -> ExperimentError {
+    ExperimentError::Runtime(e.to_string())
+}
+
+impl LoopObserver for Recorder {
+    fn trial_start(&mut self, t: &TrialStart) -> Result<(), ExperimentError> {
+        self.record_trial(t).map_err(runtime)
+    }
+    fn scan(&mut self, trial: usize, scan: &B5Scan) -> Result<(), ExperimentError> {
+        self.record_scan(trial, scan).map_err(runtime)
+    }
+    fn event(&mut self, e: &LoopEvent) -> Result<(), ExperimentError> {
+        self.record_event(e).map_err(runtime)
+    }
+    fn sample(&mut self, s: &Sample) -> Result<(), ExperimentError> {
+        self.record_truth(s).map_err(runtime)
+    }
+}
+
+/// One thing read back from a recording, in file order.
+#[derive(Debug, Clone)]
+pub enum Item {
+    TrialStart(TrialStart),
+    /// A complete B5-scan (`trial`, scan).
+    Scan(usize, Box<B5Scan>),
+    Event(LoopEvent),
+}
+
+/// A recording opened for reading.
+pub struct Recording {
+    path: PathBuf,
+    map: memmap2::Mmap,
+}
+
+/// How reading a recording ended.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ReadEnd {
+    /// The file has its summary and footer (a clean stop).
+    pub complete: bool,
+    /// Why reading stopped early (a cut file), if it did.
+    pub cut: Option<String>,
+    pub messages: u64,
+}
+
+/// Opens a recording.
+pub fn open(path: &Path) -> Result<Recording, RecordError> {
+    let err = |what: String| RecordError::Read {
+        path: path.to_path_buf(),
+        what,
+    };
+    let f = File::open(path).map_err(|e| err(e.to_string()))?;
+    // Safety: the file is only read; a concurrent writer could change it
+    // under us, which at worst yields a parse error.
+    let map = unsafe { memmap2::Mmap::map(&f) }.map_err(|e| err(e.to_string()))?;
+    if map.len() < 8 || &map[..8] != b"\x89MCAP0\r\n" {
+        return Err(err("not an MCAP file (bad magic)".into()));
+    }
+    Ok(Recording {
+        path: path.to_path_buf(),
+        map,
+    })
+}
+
+#[derive(Deserialize)]
+#[serde(tag = "event", rename_all = "snake_case")]
+enum TrialRecord {
+    TrialStart(TrialStart),
+}
+
+impl Recording {
+    fn err(&self, what: String) -> RecordError {
+        RecordError::Read {
+            path: self.path.clone(),
+            what,
+        }
+    }
+
+    /// The run's metadata.
+    pub fn info(&self) -> Result<RunInfo, RecordError> {
+        let it = mcap::read::ChunkFlattener::new_with_options(
+            &self.map,
+            mcap::read::Options::IgnoreEndMagic.into(),
+        )
+        .map_err(|e| self.err(e.to_string()))?;
+        for r in it {
+            match r {
+                Ok(Record::Metadata(m)) if m.name == "mocomp" => {
+                    let get = |k: &str| m.metadata.get(k).cloned().unwrap_or_default();
+                    return Ok(RunInfo {
+                        source: get("source"),
+                        config_toml: get("config_toml"),
+                    });
+                }
+                Ok(_) => {}
+                Err(e) => return Err(self.err(format!("no `mocomp` metadata before {e}"))),
+            }
+        }
+        Err(self.err("no `mocomp` metadata record (not a mocomp recording?)".into()))
+    }
+
+    /// Reads everything in file order, handing each item to `f`. A cut file
+    /// is read up to its last complete chunk; the return value says so.
+    pub fn read(
+        &self,
+        f: &mut dyn FnMut(Item) -> Result<(), RecordError>,
+    ) -> Result<ReadEnd, RecordError> {
+        let it = mcap::read::ChunkFlattener::new_with_options(
+            &self.map,
+            mcap::read::Options::IgnoreEndMagic.into(),
+        )
+        .map_err(|e| self.err(e.to_string()))?;
+        let mut topics: BTreeMap<u16, String> = BTreeMap::new();
+        let mut images: Vec<BScan> = Vec::new();
+        let mut end = ReadEnd {
+            complete: false,
+            cut: None,
+            messages: 0,
+        };
+        for r in it {
+            let r = match r {
+                Ok(r) => r,
+                Err(e) => {
+                    end.cut = Some(e.to_string());
+                    break;
+                }
+            };
+            match r {
+                Record::Channel(c) => {
+                    topics.insert(c.id, c.topic.clone());
+                }
+                Record::Footer(_) => end.complete = true,
+                Record::Message { header, data } => {
+                    end.messages += 1;
+                    let topic = topics.get(&header.channel_id).map(String::as_str);
+                    match topic {
+                        Some(topics::IMAGE) => {
+                            let img =
+                                Image::from_bytes(&data).map_err(|e| self.err(e.to_string()))?;
+                            images.push(image_to_bscan(&img).map_err(|e| self.err(e))?);
+                        }
+                        Some(topics::B5SCAN) => {
+                            let b: B5Record = serde_json::from_slice(&data)
+                                .map_err(|e| self.err(format!("bad {}: {e}", topics::B5SCAN)))?;
+                            let n = b.t_bscan_s.len();
+                            if images.len() != n {
+                                return Err(self.err(format!(
+                                    "B5-scan {} has {} images, expected {n}",
+                                    b.seq,
+                                    images.len()
+                                )));
+                            }
+                            let scan = B5Scan {
+                                seq: b.seq,
+                                t_start_s: b.t_start_s,
+                                t_end_s: b.t_end_s,
+                                t_bscan_s: b.t_bscan_s,
+                                bscans: std::mem::take(&mut images),
+                                truth: None,
+                            };
+                            f(Item::Scan(b.trial, Box::new(scan)))?;
+                        }
+                        Some(topics::LOOP) => {
+                            if let Ok(e) = serde_json::from_slice::<LoopEvent>(&data) {
+                                f(Item::Event(e))?;
+                            } else {
+                                let TrialRecord::TrialStart(t) = serde_json::from_slice(&data)
+                                    .map_err(|e| self.err(format!("bad {}: {e}", topics::LOOP)))?;
+                                f(Item::TrialStart(t))?;
+                            }
+                        }
+                        _ => {}
+                    }
+                }
+                _ => {}
+            }
+        }
+        Ok(end)
+    }
+}
+
+/// A mono8 (or mono16 / 32FC1, scaled to 8 bits) image as a B-scan.
+pub fn image_to_bscan(img: &Image) -> Result<BScan, String> {
+    let (w, h) = (img.width as usize, img.height as usize);
+    let bpp = match img.encoding.as_str() {
+        "mono8" | "8UC1" => 1,
+        "mono16" | "16UC1" => 2,
+        "32FC1" => 4,
+        e => {
+            return Err(format!(
+                "unsupported image encoding `{e}` (mono8, mono16, 32FC1)"
+            ))
+        }
+    };
+    let step = img.step as usize;
+    if step < w * bpp || img.data.len() < step * h {
+        return Err(format!(
+            "image of {w} x {h} ({}) has step {step} and {} bytes, needs at least {}",
+            img.encoding,
+            img.data.len(),
+            w * bpp * h
+        ));
+    }
+    let mut px = vec![0u8; w * h];
+    for r in 0..h {
+        let row = &img.data[r * step..r * step + w * bpp];
+        let out = &mut px[r * w..(r + 1) * w];
+        match bpp {
+            1 => out.copy_from_slice(row),
+            2 => {
+                for (o, c) in out.iter_mut().zip(row.chunks_exact(2)) {
+                    let v = if img.is_bigendian != 0 {
+                        u16::from_be_bytes([c[0], c[1]])
+                    } else {
+                        u16::from_le_bytes([c[0], c[1]])
+                    };
+                    *o = (v >> 8) as u8;
+                }
+            }
+            _ => {
+                for (o, c) in out.iter_mut().zip(row.chunks_exact(4)) {
+                    let b = [c[0], c[1], c[2], c[3]];
+                    let v = if img.is_bigendian != 0 {
+                        f32::from_be_bytes(b)
+                    } else {
+                        f32::from_le_bytes(b)
+                    };
+                    // 32FC1 intensities are taken as 0..1 (non-finite -> 0).
+                    *o = if v.is_finite() {
+                        (v.clamp(0.0, 1.0) * 255.0).round() as u8
+                    } else {
+                        0
+                    };
+                }
+            }
+        }
+    }
+    BScan::from_row_major(w, h, &px).map_err(|e| e.to_string())
+}
