@@ -373,6 +373,8 @@ pub fn node(a: &NodeArgs) -> Result<()> {
     if let Some(c) = a.controller {
         set_controller(&mut cfg, c);
     }
+    // Over ROS the pose can stop arriving: the supervisor then holds.
+    cfg.supervisor.rules.pose_timeout_s = a.pose_timeout;
     cfg.validate().map_err(user)?;
     if !matches!(cfg.task, TaskConfig::HoldDistance { .. }) {
         return Err(user(
@@ -454,6 +456,11 @@ pub fn node(a: &NodeArgs) -> Result<()> {
     let mut commands = 0u64;
     let mut fired: Vec<Fired> = Vec::new();
     let mut last_mask = u8::MAX;
+    // Until the first complete B5-scan the loop does not run (nothing to
+    // act on, and the stale-data rule would retract a robot that never
+    // moved): the node only says "zero" at 10 Hz.
+    let mut started = false;
+    let mut next_idle_zero_s = 0.0;
     let result: Result<()> = (|| {
         loop {
             if SHUTDOWN.load(Ordering::SeqCst) {
@@ -480,10 +487,18 @@ pub fn node(a: &NodeArgs) -> Result<()> {
             let t = now();
             let robot_now = robot.filter(|r| t - r.t_s <= a.pose_timeout);
             if robot.is_some() && robot_now.is_none() {
-                problems.report(&who, "pose stopped arriving", "the supervisor holds");
+                problems.report(
+                    &who,
+                    "pose stopped arriving",
+                    &format!("none for {:.2} s; the supervisor holds", a.pose_timeout),
+                );
                 robot = None;
             }
-            if lp.engage_due(t) {
+            if !started && t >= next_idle_zero_s {
+                next_idle_zero_s = t + 0.1;
+                vel.send(TipVelocity::ZERO, a.ros.z_sign, wall_s());
+            }
+            if started && lp.engage_due(t) {
                 lp.engage(t, robot_now);
                 if let Some(r) = recorder.as_mut() {
                     r.record_event(&LoopEvent::Engage {
@@ -566,6 +581,7 @@ pub fn node(a: &NodeArgs) -> Result<()> {
                 if let Some(r) = recorder.as_mut() {
                     r.record_scan(0, &scan)?;
                 }
+                started = true;
                 let (m, _) = perception
                     .measure(&scan, &mut |_| false)
                     .map_err(|e| anyhow!(e))?;
@@ -601,7 +617,7 @@ pub fn node(a: &NodeArgs) -> Result<()> {
                 }
             }
             let t = now();
-            if lp.tick_due(t) {
+            if started && lp.tick_due(t) {
                 let robot_now = robot.filter(|r| t - r.t_s <= a.pose_timeout);
                 let v = lp.on_tick(t, robot_now, &mut |f| fired.push(f));
                 if let Some(v) = v {
@@ -685,6 +701,10 @@ pub struct TwinNodeArgs {
     /// The robot publishes its pose at this rate (Hz).
     #[arg(long, default_value_t = 100.0)]
     pose_rate: f64,
+    /// Fault injection: stop publishing the robot pose after this many
+    /// seconds (tests the node's pose-loss rule).
+    #[arg(long)]
+    pose_stop_after: Option<f64>,
     /// The robot stops if no command arrives for this long (s); 0: never.
     #[arg(long, default_value_t = 0.5)]
     command_timeout: f64,
@@ -862,7 +882,8 @@ pub fn twin_node(a: &TwinNodeArgs) -> Result<()> {
                 r.record_scan(0, &scan)?;
             }
         }
-        if t >= next_pose_s {
+        let pose_on = a.pose_stop_after.is_none_or(|s| t < s);
+        if pose_on && t >= next_pose_s {
             next_pose_s = t + 1.0 / a.pose_rate;
             if let Some(p) = twin.measured(t) {
                 pose.send(
@@ -910,6 +931,13 @@ pub fn twin_node(a: &TwinNodeArgs) -> Result<()> {
             "last_command_mm_per_s": [last_cmd.vx_mm_per_s, last_cmd.vz_mm_per_s],
             "engaged_at_s": engaged_at.map(|e| e.0),
             "driven_s": engaged_at.map(|e| last_nonzero_s - e.0),
+            // (twin time s, distance error um) every 50 ms while driven.
+            "error_series": errors
+                .iter()
+                .filter(|(t, _)| *t <= last_nonzero_s)
+                .step_by(5)
+                .map(|(t, e)| [(t * 1000.0).round() / 1000.0, (e * 100.0).round() / 100.0])
+                .collect::<Vec<_>>(),
             "max_abs_error_um": max_abs,
             "rms_error_um": rms,
             "stopped_by_watchdog": stopped_by_watchdog,

@@ -45,6 +45,9 @@ fn algorithm_crates_stay_pure() {
         "toml",
         "mocomp-unet",
         "burn",
+        "mocomp-ros",
+        "mocomp-record",
+        "mcap",
     ];
     for krate in ["mocomp-core", "mocomp-perception", "mocomp-control"] {
         let d = deps(krate);
@@ -60,6 +63,26 @@ fn algorithm_crates_stay_pure() {
         for f in ["mocomp-unet", "burn"] {
             assert!(!d.iter().any(|x| x == f), "{krate} depends on {f}");
         }
+    }
+    // Experiments (the loop itself) know nothing of ROS or recordings; the
+    // ROS client knows nothing of mocomp's algorithms.
+    for f in ["mocomp-ros", "mocomp-record", "mcap"] {
+        assert!(
+            !deps("mocomp-experiment").iter().any(|x| x == f),
+            "mocomp-experiment depends on {f}"
+        );
+    }
+    for f in [
+        "mocomp-core",
+        "mocomp-perception",
+        "mocomp-control",
+        "mocomp-experiment",
+        "mocomp-twin",
+    ] {
+        assert!(
+            !deps("mocomp-ros").iter().any(|x| x == f),
+            "mocomp-ros depends on {f}"
+        );
     }
     // The network crate reads weights but knows nothing of the twin,
     // experiments or the CLI.

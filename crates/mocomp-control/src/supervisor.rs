@@ -15,7 +15,10 @@
 //!    motion towards the tip since (`retina_speed_bound_um_per_s`); downward
 //!    velocity is capped so that the tip stays above the limit over
 //!    `horizon_s`, and above the limit it is driven back up.
-//! 4. **Limits**: speed and acceleration.
+//! 4. **Pose lost** (only when `pose_timeout_s > 0`, as the ROS node sets
+//!    it): no robot position for longer than that -> hold (zero velocity),
+//!    since the command can no longer be anchored.
+//! 5. **Limits**: speed and acceleration.
 //!
 //! Every rule that changes a command is counted once per episode (when it
 //! becomes active) and reported with its reason.
@@ -42,11 +45,13 @@ pub enum Reason {
     AccelLimit,
     /// A non-finite command was replaced by zero.
     NonFinite,
+    /// No robot position for too long: holding.
+    PoseLost,
 }
 
 impl Reason {
     /// All reasons, in report order.
-    pub const ALL: [Reason; 7] = [
+    pub const ALL: [Reason; 8] = [
         Reason::Stale,
         Reason::Retract,
         Reason::LowQuality,
@@ -54,6 +59,7 @@ impl Reason {
         Reason::SpeedLimit,
         Reason::AccelLimit,
         Reason::NonFinite,
+        Reason::PoseLost,
     ];
     /// Snake-case name for logs and JSON.
     pub fn name(self) -> &'static str {
@@ -65,6 +71,7 @@ impl Reason {
             Reason::SpeedLimit => "speed_limit",
             Reason::AccelLimit => "accel_limit",
             Reason::NonFinite => "non_finite",
+            Reason::PoseLost => "pose_lost",
         }
     }
     fn bit(self) -> u8 {
@@ -98,6 +105,9 @@ pub struct SupervisorParams {
     pub drive_up_window_s: f64,
     pub speed_max_mm_per_s: f64,
     pub accel_max_mm_per_s2: f64,
+    /// Hold when no robot position arrived for this long (s); 0: off (the
+    /// twin's controllers dead-reckon through encoder dropouts).
+    pub pose_timeout_s: f64,
 }
 
 impl Default for SupervisorParams {
@@ -119,6 +129,7 @@ impl Default for SupervisorParams {
             drive_up_window_s: 0.15,
             speed_max_mm_per_s: 1.0,
             accel_max_mm_per_s2: 6.0,
+            pose_timeout_s: 0.0,
         }
     }
 }
@@ -127,6 +138,7 @@ impl SupervisorParams {
     /// Checks ranges; names the offending field.
     pub fn validate(&self) -> Result<(), ControlError> {
         check("supervisor.stale_s", self.stale_s, 0.0, 60.0)?;
+        check("supervisor.pose_timeout_s", self.pose_timeout_s, 0.0, 60.0)?;
         check("supervisor.stale_ramp_s", self.stale_ramp_s, 0.0, 60.0)?;
         check(
             "supervisor.retract_after_s",
@@ -216,8 +228,10 @@ pub struct Supervisor {
     last_t_s: f64,
     retract_from_z_um: Option<f64>,
     active: u8,
-    counts: [u64; 7],
+    counts: [u64; 8],
     robot_z_um: Option<f64>,
+    /// When the last robot position arrived.
+    last_pose_t_s: f64,
     /// (time, median ILM) of the last good scan.
     last_good: Option<(f64, f64)>,
     /// Recent peak retinal speed seen between good scans (decaying max).
@@ -237,8 +251,9 @@ impl Supervisor {
             last_t_s: f64::NAN,
             retract_from_z_um: None,
             active: 0,
-            counts: [0; 7],
+            counts: [0; 8],
             robot_z_um: None,
+            last_pose_t_s: start_s,
             last_good: None,
             observed_speed: None,
         })
@@ -321,6 +336,7 @@ impl Supervisor {
     ) -> (TipVelocity, u8) {
         if let Some(r) = robot.filter(|r| r.z_um.is_finite()) {
             self.robot_z_um = Some(r.z_um);
+            self.last_pose_t_s = now_s;
         }
         let dt = if self.last_t_s.is_finite() {
             (now_s - self.last_t_s).clamp(0.0, 0.1)
@@ -399,6 +415,10 @@ impl Supervisor {
                 v.vx_mm_per_s = 0.0;
             }
         }
+        if self.p.pose_timeout_s > 0.0 && now_s - self.last_pose_t_s > self.p.pose_timeout_s {
+            fired |= Reason::PoseLost.bit();
+            v = TipVelocity::ZERO;
+        }
         // Limits.
         let vmax = self.p.speed_max_mm_per_s;
         if v.vz_mm_per_s.abs() > vmax || v.vx_mm_per_s.abs() > vmax {
@@ -414,7 +434,8 @@ impl Supervisor {
                 & (Reason::Stale.bit()
                     | Reason::Retract.bit()
                     | Reason::LowQuality.bit()
-                    | Reason::NoGoDepth.bit())
+                    | Reason::NoGoDepth.bit()
+                    | Reason::PoseLost.bit())
                 != 0;
             if !safety
                 && ((v.vz_mm_per_s - lz).abs() > dv + 1e-12
@@ -512,6 +533,48 @@ mod tests {
         assert_eq!(v, TipVelocity::ZERO);
         let c: Vec<_> = s.counts().filter(|c| c.1 > 0).collect();
         assert_eq!(c, vec![(Reason::Stale, 1), (Reason::Retract, 1)]);
+    }
+
+    #[test]
+    fn a_pose_that_stops_arriving_holds_the_robot() {
+        let p = SupervisorParams {
+            pose_timeout_s: 0.3,
+            ..Default::default()
+        };
+        let mut s = Supervisor::new(p, 0.0).unwrap();
+        let mut t = 0.0;
+        s.on_scan(t, &scan(t, 3000, None), robot(t, 0.0));
+        let (v, f) = s.filter(0.05, DOWN, robot(0.05, 0.0));
+        assert_eq!((v, f), (DOWN, 0));
+        // Scans keep coming, the pose stops.
+        for _ in 0..6 {
+            t += 0.1;
+            s.on_scan(t, &scan(t, 3000, None), None);
+            let (v, f) = s.filter(t, DOWN, None);
+            if t - 0.05 > 0.3 + 1e-9 {
+                assert_eq!(v, TipVelocity::ZERO, "holds at t = {t}");
+                assert!(Supervisor::reasons(f).any(|r| r == Reason::PoseLost));
+            } else {
+                assert_eq!(v, DOWN, "still within the timeout at t = {t}");
+            }
+        }
+        // The pose is back: commands pass again (ramping up at the
+        // acceleration limit, not jumping).
+        let (v, _) = s.filter(t + 0.01, DOWN, robot(t + 0.01, 0.0));
+        assert!(v.vz_mm_per_s > 0.0 && v.vz_mm_per_s <= DOWN.vz_mm_per_s);
+        assert_eq!(
+            s.counts().find(|c| c.0 == Reason::PoseLost).map(|c| c.1),
+            Some(1)
+        );
+        // Off by default: the twin's controllers ride through dropouts.
+        let mut s = Supervisor::new(SupervisorParams::default(), 0.0).unwrap();
+        s.on_scan(0.0, &scan(0.0, 3000, None), None);
+        assert_eq!(s.filter(0.2, DOWN, None).0, DOWN);
+        let bad = SupervisorParams {
+            pose_timeout_s: -1.0,
+            ..Default::default()
+        };
+        assert!(Supervisor::new(bad, 0.0).is_err());
     }
 
     #[test]

@@ -1,0 +1,409 @@
+//! The loop over a real ROS master (Debian's `rosmaster`, installed by
+//! `.ci/run`): `twin-node` and `node` as separate processes, `rostopic` as a
+//! client we did not write, and bad input sent by a publisher of our own.
+//! Without ROS these tests fail unless `MOCOMP_SKIP_ROS=1`.
+
+mod common;
+
+use common::tmp;
+use mocomp_ros::msg::{Header, Image, Time, Vector3};
+use mocomp_ros::{Node, NodeOptions};
+use std::path::Path;
+use std::process::{Child, Command, Stdio};
+use std::sync::Mutex;
+use std::time::{Duration, Instant};
+
+/// The loop runs in real time: one ROS test at a time.
+static SERIAL: Mutex<()> = Mutex::new(());
+
+struct Proc(Child);
+impl Drop for Proc {
+    fn drop(&mut self) {
+        let _ = self.0.kill();
+        let _ = self.0.wait();
+    }
+}
+
+fn free_port() -> u16 {
+    std::net::TcpListener::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port()
+}
+
+/// A master on a free port, or `None` when ROS is absent and skipped.
+fn master() -> Option<(Proc, String)> {
+    if std::env::var("MOCOMP_SKIP_ROS").is_ok_and(|v| v == "1") {
+        eprintln!("MOCOMP_SKIP_ROS=1: skipping the ROS loop test");
+        return None;
+    }
+    let port = free_port();
+    let child = Command::new("rosmaster")
+        .args(["--core", "-p", &port.to_string()])
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .expect(
+            "rosmaster not found: install Debian's ros-core (see .ci/run) or set MOCOMP_SKIP_ROS=1",
+        );
+    let p = Proc(child);
+    let uri = format!("http://127.0.0.1:{port}/");
+    let t0 = Instant::now();
+    while t0.elapsed() < Duration::from_secs(20) {
+        if Node::new(NodeOptions::new(&uri, "/probe")).is_ok() {
+            return Some((p, uri));
+        }
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    panic!("rosmaster did not come up on {uri}");
+}
+
+fn spawn(args: &[&str], uri: &str, log: &Path) -> Proc {
+    let f = std::fs::File::create(log).unwrap();
+    Proc(
+        Command::new(env!("CARGO_BIN_EXE_mocomp"))
+            .args(args)
+            .env("ROS_MASTER_URI", uri)
+            .stdout(f.try_clone().unwrap())
+            .stderr(f)
+            .spawn()
+            .unwrap(),
+    )
+}
+
+fn sigterm(p: &mut Proc) -> std::process::ExitStatus {
+    // SAFETY: sending a signal to our own child.
+    unsafe {
+        libc::kill(p.0.id() as i32, libc::SIGTERM);
+    }
+    let t0 = Instant::now();
+    loop {
+        if let Some(s) = p.0.try_wait().unwrap() {
+            return s;
+        }
+        assert!(
+            t0.elapsed() < Duration::from_secs(20),
+            "process ignored SIGTERM"
+        );
+        std::thread::sleep(Duration::from_millis(50));
+    }
+}
+
+fn json(p: &Path) -> serde_json::Value {
+    let text = std::fs::read_to_string(p).unwrap_or_else(|e| panic!("{}: {e}", p.display()));
+    serde_json::from_str(&text).unwrap()
+}
+
+const CONFIG: &str = r#"
+name = "ros-loop"
+seed = 5
+duration_s = 20.0
+[motion]
+kind = "sinusoid"
+amplitude_um = 100.0
+period_s = 5.0
+phase_rad = 0.0
+random_phase = true
+[task]
+kind = "hold_distance"
+start_height_um = [100.0, 400.0]
+warmup_s = 1.5
+engage = "immediately"
+[controller]
+kind = "predictive"
+[segmenter]
+kind = "classical"
+"#;
+
+#[test]
+fn twin_node_and_node_close_the_loop_over_a_real_master() {
+    let _g = SERIAL.lock().unwrap_or_else(|p| p.into_inner());
+    let Some((_m, uri)) = master() else { return };
+    let d = tmp("ros_loop");
+    let cfg = d.join("loop.toml");
+    std::fs::write(&cfg, CONFIG).unwrap();
+    let cfg_s = cfg.to_str().unwrap();
+    let twin_stats = d.join("twin.json");
+    let node_stats = d.join("node.json");
+    let mut twin = spawn(
+        &[
+            "twin-node",
+            cfg_s,
+            "--duration",
+            "40",
+            "--stats",
+            twin_stats.to_str().unwrap(),
+        ],
+        &uri,
+        &d.join("twin.log"),
+    );
+    std::thread::sleep(Duration::from_millis(500));
+    let mut node = spawn(
+        &[
+            "node",
+            "--config",
+            cfg_s,
+            "--stats",
+            node_stats.to_str().unwrap(),
+        ],
+        &uri,
+        &d.join("node.log"),
+    );
+    // A client we did not write sees the commands on the authors' topic.
+    let echo = Command::new("rostopic")
+        .args(["echo", "-n", "3", "/eyerobot2/desiredTipVelocities"])
+        .env("ROS_MASTER_URI", &uri)
+        .stdout(Stdio::piped())
+        .stderr(Stdio::null())
+        .spawn()
+        .expect("rostopic");
+    let echo_out = echo.wait_with_output().unwrap();
+    let echoed = String::from_utf8_lossy(&echo_out.stdout).to_string();
+    assert!(
+        echoed.matches("z: ").count() >= 3,
+        "rostopic echo printed: {echoed}"
+    );
+    std::thread::sleep(Duration::from_secs(15));
+    // Killing the node stops the robot.
+    let st = sigterm(&mut node);
+    assert!(
+        st.success(),
+        "node exit: {st:?}; log: {}",
+        std::fs::read_to_string(d.join("node.log")).unwrap()
+    );
+    std::thread::sleep(Duration::from_millis(500));
+    let st = sigterm(&mut twin);
+    assert!(st.success(), "twin-node exit: {st:?}");
+    let tw = json(&twin_stats);
+    let nd = json(&node_stats);
+    let last = tw["last_command_mm_per_s"].as_array().unwrap();
+    assert_eq!(last[1].as_f64(), Some(0.0), "twin stats: {tw}");
+    assert_eq!(last[0].as_f64(), Some(0.0));
+    let driven = tw["driven_s"].as_f64().unwrap();
+    assert!(driven > 10.0, "driven for {driven} s only: {tw}");
+    assert!(nd["scans"].as_u64().unwrap() > 100, "{nd}");
+    assert_eq!(nd["problems"], serde_json::json!({}), "{nd}");
+    // The same experiment in process.
+    let out = d.join("inproc");
+    let o = common::mocomp(&["run", cfg_s, "--quiet", "--out", out.to_str().unwrap()]);
+    assert!(o.status.success());
+    let m = json(&out.join("metrics.json"));
+    let (max_in, rms_in) = (
+        m["max_abs_error_um"].as_f64().unwrap(),
+        m["rms_error_um"].as_f64().unwrap(),
+    );
+    let (max_ros, rms_ros) = (
+        tw["max_abs_error_um"].as_f64().unwrap(),
+        tw["rms_error_um"].as_f64().unwrap(),
+    );
+    eprintln!(
+        "over ROS: max {max_ros:.2} um, RMS {rms_ros:.2} um; in process: max {max_in:.2} um, RMS {rms_in:.2} um; latency p50 {} ms, p99 {} ms",
+        nd["latency_ms_p50"], nd["latency_ms_p99"]
+    );
+    assert!(
+        max_ros <= 2.0 * max_in,
+        "max {max_ros} vs {max_in} in process"
+    );
+    assert!(
+        rms_ros <= 2.0 * rms_in,
+        "RMS {rms_ros} vs {rms_in} in process"
+    );
+}
+
+fn image(seq: u32, t_s: f64, w: u32, h: u32, enc: &str, bpp: u32) -> Image {
+    Image {
+        header: Header {
+            seq,
+            stamp: Time::from_s(t_s),
+            frame_id: "oct".into(),
+        },
+        height: h,
+        width: w,
+        encoding: enc.into(),
+        is_bigendian: 0,
+        step: w * bpp,
+        data: vec![40; (w * h * bpp) as usize],
+    }
+}
+
+fn now_s() -> f64 {
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .unwrap()
+        .as_secs_f64()
+}
+
+#[test]
+fn bad_input_never_crashes_the_node_or_moves_the_robot() {
+    let _g = SERIAL.lock().unwrap_or_else(|p| p.into_inner());
+    let Some((_m, uri)) = master() else { return };
+    let d = tmp("ros_bad_input");
+    let cfg = d.join("loop.toml");
+    std::fs::write(&cfg, CONFIG).unwrap();
+    let stats = d.join("node.json");
+    let mut node = spawn(
+        &[
+            "node",
+            "--config",
+            cfg.to_str().unwrap(),
+            "--stats",
+            stats.to_str().unwrap(),
+        ],
+        &uri,
+        &d.join("node.log"),
+    );
+    let me = Node::new(NodeOptions::new(&uri, "/bad_oct")).unwrap();
+    let mut images = me.advertise::<Image>("oct_b_scan", false).unwrap();
+    let cmds = me
+        .subscribe::<Vector3>("/eyerobot2/desiredTipVelocities", 10_000)
+        .unwrap();
+    let t0 = Instant::now();
+    while images.subscribers() == 0 {
+        assert!(
+            t0.elapsed() < Duration::from_secs(20),
+            "the node never subscribed"
+        );
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    let mut seq = 0;
+    let mut send = |img: Image| {
+        images.publish(&img);
+        std::thread::sleep(Duration::from_millis(20));
+    };
+    for _ in 0..2 {
+        // Wrong size.
+        for _ in 0..5 {
+            seq += 1;
+            send(image(seq, now_s(), 640, 480, "mono8", 1));
+        }
+        // Wrong encoding.
+        for _ in 0..5 {
+            seq += 1;
+            send(image(seq, now_s(), 1000, 1024, "rgb8", 3));
+        }
+        // Data shorter than the header says.
+        let mut short = image(seq, now_s(), 1000, 1024, "mono8", 1);
+        short.data.truncate(1000);
+        send(short);
+        // A B5-scan with a missing B-scan: 3, a gap, then 2.
+        for k in 0..5 {
+            seq += 1;
+            if k == 3 {
+                std::thread::sleep(Duration::from_millis(150));
+            }
+            send(image(seq, now_s(), 1000, 1024, "mono16", 2));
+        }
+        // A stale B5-scan (stamped 5 s ago).
+        let old = now_s() - 5.0;
+        for k in 0..5 {
+            seq += 1;
+            send(image(seq, old + 0.02 * k as f64, 1000, 1024, "mono8", 1));
+        }
+    }
+    std::thread::sleep(Duration::from_millis(500));
+    let st = sigterm(&mut node);
+    assert!(st.success(), "node crashed: {st:?}");
+    let mut n = 0;
+    while let Some(c) = cmds.try_recv() {
+        let c = c.unwrap();
+        assert_eq!((c.x, c.y, c.z), (0.0, 0.0, 0.0), "the robot was moved");
+        n += 1;
+    }
+    assert!(n > 10, "only {n} commands heard");
+    let s = json(&stats);
+    let p = &s["problems"];
+    for reason in [
+        "wrong image size",
+        "bad image",
+        "B5-scan with a missing B-scan",
+        "stale B5-scan",
+    ] {
+        assert!(
+            p[reason].as_u64().unwrap_or(0) >= 1,
+            "{reason} not logged: {s}"
+        );
+    }
+    let log = std::fs::read_to_string(d.join("node.log")).unwrap();
+    assert!(log.contains("unsupported image encoding `rgb8`"), "{log}");
+    assert!(log.contains("640 x 480 pixels"), "{log}");
+    assert_eq!(s["scans"].as_u64(), Some(0), "{s}");
+}
+
+#[test]
+fn a_pose_that_stops_arriving_makes_the_supervisor_hold() {
+    let _g = SERIAL.lock().unwrap_or_else(|p| p.into_inner());
+    let Some((_m, uri)) = master() else { return };
+    let d = tmp("ros_pose_lost");
+    let cfg = d.join("loop.toml");
+    std::fs::write(&cfg, CONFIG).unwrap();
+    let cfg_s = cfg.to_str().unwrap();
+    let twin_stats = d.join("twin.json");
+    let node_stats = d.join("node.json");
+    let mut twin = spawn(
+        &[
+            "twin-node",
+            cfg_s,
+            "--duration",
+            "40",
+            "--pose-stop-after",
+            "5",
+            "--command-timeout",
+            "0",
+            "--stats",
+            twin_stats.to_str().unwrap(),
+        ],
+        &uri,
+        &d.join("twin.log"),
+    );
+    std::thread::sleep(Duration::from_millis(300));
+    let mut node = spawn(
+        &[
+            "node",
+            "--config",
+            cfg_s,
+            "--stats",
+            node_stats.to_str().unwrap(),
+        ],
+        &uri,
+        &d.join("node.log"),
+    );
+    let me = Node::new(NodeOptions::new(&uri, "/listener")).unwrap();
+    let cmds = me
+        .subscribe::<Vector3>("/eyerobot2/desiredTipVelocities", 100_000)
+        .unwrap();
+    std::thread::sleep(Duration::from_secs(9));
+    let mut heard: Vec<(Instant, f64)> = Vec::new();
+    while let Some(c) = cmds.try_recv() {
+        heard.push((Instant::now(), c.unwrap().z));
+    }
+    assert!(
+        heard.iter().any(|c| c.1 != 0.0),
+        "the loop never moved the robot"
+    );
+    // From well after the pose stopped, every command is zero.
+    std::thread::sleep(Duration::from_secs(2));
+    let mut late = 0;
+    while let Some(c) = cmds.try_recv() {
+        assert_eq!(c.unwrap().z, 0.0, "moved without a pose");
+        late += 1;
+    }
+    assert!(
+        late > 50,
+        "the node went quiet ({late} commands) instead of holding"
+    );
+    sigterm(&mut node);
+    sigterm(&mut twin);
+    let nd = json(&node_stats);
+    assert!(
+        nd["supervisor"]["pose_lost"].as_u64().unwrap_or(0) >= 1,
+        "{nd}"
+    );
+    assert!(
+        nd["problems"]["pose stopped arriving"]
+            .as_u64()
+            .unwrap_or(0)
+            >= 1,
+        "{nd}"
+    );
+}
