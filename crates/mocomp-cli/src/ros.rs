@@ -16,7 +16,7 @@ use clap::Args;
 use mocomp_core::{B5Scan, BScan, Rng, ScanSource, TipPosition, TipRobot, TipVelocity};
 use mocomp_experiment::pipeline::{CommandLoop, Fired, LoopEvent, Perception, TrialStart};
 use mocomp_experiment::runner::trial_controller;
-use mocomp_experiment::{ExperimentConfig, TaskConfig};
+use mocomp_experiment::{ExperimentConfig, Phase, Sample, TaskConfig};
 use mocomp_record::{Recorder, RunInfo};
 use mocomp_ros::msg::{
     Float64, Header, Image, PoseStamped, Quaternion, RosString, Time, Transform, TwistStamped,
@@ -827,6 +827,9 @@ pub fn twin_node(a: &TwinNodeArgs) -> Result<()> {
                         vz_mm_per_s: a.ros.z_sign * v.z,
                     };
                     twin.command(t, cmd).map_err(|e| anyhow!(e.to_string()))?;
+                    if let Some(r) = recorder.as_mut() {
+                        r.record_command(t, cmd)?;
+                    }
                     received += 1;
                     last_cmd_s = t;
                     last_cmd = cmd;
@@ -886,6 +889,9 @@ pub fn twin_node(a: &TwinNodeArgs) -> Result<()> {
         if pose_on && t >= next_pose_s {
             next_pose_s = t + 1.0 / a.pose_rate;
             if let Some(p) = twin.measured(t) {
+                if let Some(r) = recorder.as_mut() {
+                    r.record_robot(p)?;
+                }
                 pose.send(
                     Vector3 {
                         x: p.x_um / 1000.0,
@@ -899,8 +905,29 @@ pub fn twin_node(a: &TwinNodeArgs) -> Result<()> {
         if t >= next_sample_s {
             next_sample_s = t + 0.01;
             let truth = twin.truth();
-            if let Some((_, d0)) = engaged_at {
+            let d0 = engaged_at.map(|e| e.1);
+            if let Some(d0) = d0 {
                 errors.push((t, truth.distance_um() - d0));
+            }
+            if let Some(r) = recorder.as_mut() {
+                r.record_truth(&Sample {
+                    trial: 0,
+                    t_s: t,
+                    phase: if d0.is_some() {
+                        Phase::Hold
+                    } else {
+                        Phase::Warmup
+                    },
+                    stage_z_um: truth.stage_z_um,
+                    retina_z_um: truth.ilm_under_tip_um,
+                    needle_tip_z_um: truth.tip_z_um,
+                    distance_um: truth.distance_um(),
+                    distance_error_um: d0.map_or(0.0, |d0| truth.distance_um() - d0),
+                    relative_depth: truth.relative_depth(),
+                    command_mm_per_s: last_cmd.vz_mm_per_s,
+                    scan_seq: None,
+                    ilm_measured_um: None,
+                })?;
             }
         }
         std::thread::sleep(Duration::from_millis(1));

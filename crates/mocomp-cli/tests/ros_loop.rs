@@ -6,7 +6,7 @@
 mod common;
 
 use common::tmp;
-use mocomp_ros::msg::{Header, Image, Time, Vector3};
+use mocomp_ros::msg::{Float64, Header, Image, RosString, Time, Vector3};
 use mocomp_ros::{Node, NodeOptions};
 use std::path::Path;
 use std::process::{Child, Command, Stdio};
@@ -139,6 +139,7 @@ fn twin_node_and_node_close_the_loop_over_a_real_master() {
         &d.join("twin.log"),
     );
     std::thread::sleep(Duration::from_millis(500));
+    let rec = d.join("node.mcap");
     let mut node = spawn(
         &[
             "node",
@@ -146,10 +147,20 @@ fn twin_node_and_node_close_the_loop_over_a_real_master() {
             cfg_s,
             "--stats",
             node_stats.to_str().unwrap(),
+            "--record",
+            rec.to_str().unwrap(),
         ],
         &uri,
         &d.join("node.log"),
     );
+    // The node's own state topics.
+    let me = Node::new(NodeOptions::new(&uri, "/state_listener")).unwrap();
+    let distance = me
+        .subscribe::<Float64>("/mocomp/tip_distance_um", 10_000)
+        .unwrap();
+    let supervisor = me
+        .subscribe::<RosString>("/mocomp/supervisor", 100)
+        .unwrap();
     // A client we did not write sees the commands on the authors' topic.
     let echo = Command::new("rostopic")
         .args(["echo", "-n", "3", "/eyerobot2/desiredTipVelocities"])
@@ -165,6 +176,26 @@ fn twin_node_and_node_close_the_loop_over_a_real_master() {
         "rostopic echo printed: {echoed}"
     );
     std::thread::sleep(Duration::from_secs(15));
+    let mut distances = Vec::new();
+    while let Some(m) = distance.try_recv() {
+        distances.push(m.unwrap().data);
+    }
+    assert!(
+        distances.len() > 50,
+        "{} tip distances heard",
+        distances.len()
+    );
+    assert!(
+        distances
+            .iter()
+            .filter(|d| d.is_finite())
+            .all(|d| *d > 50.0 && *d < 500.0),
+        "{distances:?}"
+    );
+    let states: Vec<String> = std::iter::from_fn(|| supervisor.try_recv())
+        .map(|m| m.unwrap().data)
+        .collect();
+    assert!(!states.is_empty(), "no supervisor state");
     // Killing the node stops the robot.
     let st = sigterm(&mut node);
     assert!(
@@ -209,6 +240,46 @@ fn twin_node_and_node_close_the_loop_over_a_real_master() {
         rms_ros <= 2.0 * rms_in,
         "RMS {rms_ros} vs {rms_in} in process"
     );
+    // The node's recording replays offline to the same commands.
+    let report = d.join("replay.json");
+    let o = common::mocomp(&[
+        "replay",
+        rec.to_str().unwrap(),
+        "--out",
+        report.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let r = json(&report);
+    let n = r["report"]["commands"].as_u64().unwrap();
+    assert!(n > 500, "{r}");
+    assert_eq!(r["report"]["identical"].as_u64(), Some(n), "{r}");
+    assert_eq!(r["complete"].as_bool(), Some(true), "{r}");
+    std::fs::remove_file(&rec).unwrap();
+}
+
+#[test]
+fn a_master_that_is_not_running_is_retried_then_a_clear_error() {
+    // Needs no ROS: nothing listens on the port.
+    let port = free_port().to_string();
+    let uri = format!("http://127.0.0.1:{port}/");
+    let t0 = Instant::now();
+    let o = common::mocomp(&["node", "--master-uri", &uri, "--connect-timeout", "1.5"]);
+    let waited = t0.elapsed();
+    assert_eq!(o.status.code(), Some(2));
+    let e = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        e.contains("is roscore running") && e.contains("retrying"),
+        "{e}"
+    );
+    assert!(
+        waited >= Duration::from_millis(1400),
+        "gave up after {waited:?}"
+    );
+    let o = common::mocomp(&["twin-node", "--master-uri", &uri, "--connect-timeout", "0"]);
+    assert_eq!(o.status.code(), Some(2));
+    let o = common::mocomp(&["node", "--z-sign", "2"]);
+    assert_eq!(o.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&o.stderr).contains("--z-sign"));
 }
 
 fn image(seq: u32, t_s: f64, w: u32, h: u32, enc: &str, bpp: u32) -> Image {

@@ -316,6 +316,16 @@ impl Recorder {
         Ok(())
     }
 
+    /// Records a robot reading (OCT frame).
+    pub fn record_robot(&mut self, r: TipPosition) -> Result<(), RecordError> {
+        self.write_pose(r)
+    }
+
+    /// Records a command (OCT frame) outside the loop (what a robot received).
+    pub fn record_command(&mut self, t_s: f64, v: TipVelocity) -> Result<(), RecordError> {
+        self.write_command(t_s, v)
+    }
+
     fn write_pose(&mut self, r: TipPosition) -> Result<(), RecordError> {
         let p = PoseStamped {
             header: Header {
