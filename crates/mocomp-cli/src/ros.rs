@@ -13,7 +13,7 @@
 use crate::{load_experiment, segmenters, set_controller, user, CtrlArg, SegOpts};
 use anyhow::{anyhow, Context, Result};
 use clap::Args;
-use mocomp_core::{B5Scan, BScan, Rng, ScanSource, TipPosition, TipRobot, TipVelocity};
+use mocomp_core::{B5Scan, BScan, ScanSource, TipPosition, TipRobot, TipVelocity};
 use mocomp_experiment::pipeline::{CommandLoop, Fired, LoopEvent, Perception, TrialStart};
 use mocomp_experiment::runner::trial_controller;
 use mocomp_experiment::{ExperimentConfig, Phase, Sample, TaskConfig};
@@ -696,6 +696,8 @@ pub struct TwinNodeArgs {
     #[arg(long, default_value = "/mocomp_twin")]
     name: String,
     /// Stop after this many seconds of twin time (default: until SIGINT/SIGTERM).
+    /// Up to the config's duration the eye moves exactly as in an in-process
+    /// run of the same seed.
     #[arg(long)]
     duration: Option<f64>,
     /// The robot publishes its pose at this rate (Hz).
@@ -738,7 +740,13 @@ pub fn twin_node(a: &TwinNodeArgs) -> Result<()> {
     }
     install_signal_handlers();
     let seed = cfg.seed;
-    let horizon = if duration.is_finite() {
+    // The motion table of an in-process run of this config and seed (a
+    // physiological motion's draws depend on its length); longer runs get
+    // a longer, different table.
+    let (_, run_len_s) = mocomp_experiment::runner::trials_and_length(&cfg);
+    let horizon = if duration <= run_len_s {
+        run_len_s
+    } else if duration.is_finite() {
         duration
     } else {
         3600.0
@@ -747,16 +755,7 @@ pub fn twin_node(a: &TwinNodeArgs) -> Result<()> {
     let mut twin = Twin::new(&cfg.twin, motion, seed, true).map_err(user)?;
     let g = *twin.geometry();
     // The same start as an in-process run of this seed.
-    let mut rng = Rng::derive(seed, "task");
-    let (lo, hi) = match &cfg.task {
-        TaskConfig::HoldDistance {
-            start_height_um, ..
-        }
-        | TaskConfig::Injection {
-            start_height_um, ..
-        } => (start_height_um[0], start_height_um[1]),
-    };
-    twin.place_tip_above_ilm(rng.range(lo, hi));
+    mocomp_experiment::runner::place_tip(&cfg, &mut twin, seed);
 
     let rn = a.ros.connect(&a.name)?;
     let who = rn.name().to_string();

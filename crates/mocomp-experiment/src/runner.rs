@@ -462,16 +462,7 @@ fn run_trial(
     let mut twin = Twin::new(&cfg.twin, motion, seed, segmenter.needs_pixels())
         .map_err(|e| ExperimentError::Config(e.to_string()))?;
     let g = *twin.geometry();
-    let mut rng = Rng::derive(seed, "task");
-    let (lo, hi) = match &cfg.task {
-        TaskConfig::HoldDistance {
-            start_height_um, ..
-        }
-        | TaskConfig::Injection {
-            start_height_um, ..
-        } => (start_height_um[0], start_height_um[1]),
-    };
-    twin.place_tip_above_ilm(rng.range(lo, hi));
+    place_tip(cfg, &mut twin, seed);
     let tool_axis = twin.tool_axis();
     let insertion = make_insertion(cfg, tool_axis)?;
     let mut lp = CommandLoop::new(cfg, controller, insertion)?;
@@ -680,6 +671,21 @@ fn run_trial(
     } else {
         Ok(None)
     }
+}
+
+/// Puts the needle tip at the trial's start height above the ILM (drawn
+/// from the task's range on the trial's own stream).
+pub fn place_tip(cfg: &ExperimentConfig, twin: &mut Twin, seed: u64) {
+    let mut rng = Rng::derive(seed, "task");
+    let (lo, hi) = match &cfg.task {
+        TaskConfig::HoldDistance {
+            start_height_um, ..
+        }
+        | TaskConfig::Injection {
+            start_height_um, ..
+        } => (start_height_um[0], start_height_um[1]),
+    };
+    twin.place_tip_above_ilm(rng.range(lo, hi));
 }
 
 /// The insertion controller of an injection task (`None` for a hold task).
