@@ -39,8 +39,18 @@ fn main() {
     if let Some(o) = std::env::args().nth(4).and_then(|s| s.parse().ok()) {
         p.series_offset_psd = o;
     }
+    if let Ok(v) = std::env::var("SERIES_PERIODS") {
+        for (i, x) in v.split(',').enumerate().take(mocomp_control::SERIES_MODELS) {
+            p.series_period_s[i] = x.parse().expect("SERIES_PERIODS: numbers");
+        }
+    }
     let mut est = RetinaEstimator::new(p).unwrap();
     let (mut v2, mut vworst) = (0.0, 0.0f64);
+    // Position prediction error at these horizons after each scan, and the
+    // error of holding the current estimate instead (no prediction).
+    let horizons = [0.05, 0.1, 0.15, 0.2];
+    let mut p2 = [0.0f64; 4];
+    let mut h2 = [0.0f64; 4];
     let (mut z0, mut t) = (None, 0.0);
     let (mut worst, mut s2, mut n, mut rej, mut cost) = (0.0f64, 0.0, 0.0, 0, 0.0);
     let mut models = [0usize; mocomp_control::MODELS];
@@ -66,6 +76,14 @@ fn main() {
                 );
             }
             if t > 5.0 {
+                let now_est = est.predict(t).unwrap().0;
+                let now_truth = twin.motion().z_um(t);
+                for (k, h) in horizons.iter().enumerate() {
+                    let dp = est.predict(t + h).unwrap().0 - now_est;
+                    let dt = twin.motion().z_um(t + h) - now_truth;
+                    p2[k] += (dp - dt).powi(2);
+                    h2[k] += dt * dt;
+                }
                 let vt = twin.motion().v_um_per_s(t + 0.05);
                 let ve = est.predict(t + 0.05).unwrap().1 - vt;
                 v2 += ve * ve;
@@ -81,6 +99,13 @@ fn main() {
         "scores: {:?}",
         est.scores().map(|x| (x * 10.0).round() / 10.0)
     );
+    for (k, h) in horizons.iter().enumerate() {
+        println!(
+            "change over +{h:.2} s: predicted with RMS error {:.2} um; holding instead: {:.2} um",
+            (p2[k] / n).sqrt(),
+            (h2[k] / n).sqrt()
+        );
+    }
     println!(
         "velocity at +0.05 s: RMS error {:.1} um/s, worst {:.1} um/s",
         (v2 / n).sqrt(),
