@@ -312,6 +312,10 @@ pub struct NodeArgs {
     /// A B5-scan older than this when complete is stale and ignored (s).
     #[arg(long, default_value_t = 1.0)]
     stale_after: f64,
+    /// mono16 B-scans: shift right by this many bits to get 8-bit intensities
+    /// (8: full-range 16-bit data; 4: 12-bit data in 16-bit words).
+    #[arg(long, default_value_t = 8)]
+    mono16_shift: u32,
     /// A robot pose older than this is no pose (the supervisor holds) (s).
     #[arg(long, default_value_t = 0.3)]
     pose_timeout: f64,
@@ -354,6 +358,9 @@ fn percentile(v: &mut [f64], p: f64) -> f64 {
 /// `mocomp node`.
 pub fn node(a: &NodeArgs) -> Result<()> {
     a.ros.check()?;
+    if a.mono16_shift > 15 {
+        return Err(user("--mono16-shift must be 0..=15"));
+    }
     for (name, v) in [
         ("--max-bscan-gap", a.max_bscan_gap),
         ("--stale-after", a.stale_after),
@@ -519,7 +526,7 @@ pub fn node(a: &NodeArgs) -> Result<()> {
                         continue;
                     }
                 };
-                let b = match mocomp_record::image_to_bscan(&img) {
+                let b = match mocomp_record::image_to_bscan_with(&img, a.mono16_shift) {
                     Ok(b) if b.a_scans() == g.a_scans && b.rows() == g.rows => b,
                     Ok(b) => {
                         problems.report(

@@ -590,8 +590,16 @@ impl Recording {
     }
 }
 
-/// A mono8 (or mono16 / 32FC1, scaled to 8 bits) image as a B-scan.
+/// A mono8 (or mono16 / 32FC1, scaled to 8 bits) image as a B-scan; mono16
+/// keeps its top 8 bits.
 pub fn image_to_bscan(img: &Image) -> Result<BScan, String> {
+    image_to_bscan_with(img, 8)
+}
+
+/// As [`image_to_bscan`], with mono16 values shifted right by `mono16_shift`
+/// bits and clamped to 255 (8 keeps the top byte of full-range 16-bit data;
+/// 4 suits 12-bit data in 16-bit words).
+pub fn image_to_bscan_with(img: &Image, mono16_shift: u32) -> Result<BScan, String> {
     let (w, h) = (img.width as usize, img.height as usize);
     let bpp = match img.encoding.as_str() {
         "mono8" | "8UC1" => 1,
@@ -625,7 +633,7 @@ pub fn image_to_bscan(img: &Image) -> Result<BScan, String> {
                     } else {
                         u16::from_le_bytes([c[0], c[1]])
                     };
-                    *o = (v >> 8) as u8;
+                    *o = (v >> mono16_shift.min(15)).min(255) as u8;
                 }
             }
             _ => {
@@ -647,4 +655,49 @@ pub fn image_to_bscan(img: &Image) -> Result<BScan, String> {
         }
     }
     BScan::from_row_major(w, h, &px).map_err(|e| e.to_string())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn img(enc: &str, bpp: usize, px: &[u8]) -> Image {
+        Image {
+            header: Header::default(),
+            height: 1,
+            width: (px.len() / bpp) as u32,
+            encoding: enc.into(),
+            is_bigendian: 0,
+            step: px.len() as u32,
+            data: px.to_vec(),
+        }
+    }
+
+    #[test]
+    fn encodings_become_8_bit_b_scans() {
+        let b = image_to_bscan(&img("mono8", 1, &[0, 7, 255])).unwrap();
+        assert_eq!((b.get(0, 0), b.get(1, 0), b.get(2, 0)), (0, 7, 255));
+        // mono16 little-endian: 0x1234 -> top byte 0x12; 12-bit 0x0fff -> 255 with shift 4.
+        let m16 = img("mono16", 2, &[0x34, 0x12, 0xff, 0x0f]);
+        let b = image_to_bscan(&m16).unwrap();
+        assert_eq!((b.get(0, 0), b.get(1, 0)), (0x12, 0x0f));
+        let b = image_to_bscan_with(&m16, 4).unwrap();
+        assert_eq!((b.get(0, 0), b.get(1, 0)), (255, 255));
+        let mut f = Vec::new();
+        for v in [0.0f32, 0.5, 2.0, f32::NAN] {
+            f.extend_from_slice(&v.to_le_bytes());
+        }
+        let b = image_to_bscan(&img("32FC1", 4, &f)).unwrap();
+        assert_eq!(
+            (b.get(0, 0), b.get(1, 0), b.get(2, 0), b.get(3, 0)),
+            (0, 128, 255, 0)
+        );
+        let e = image_to_bscan(&img("rgb8", 3, &[1, 2, 3])).unwrap_err();
+        assert!(e.contains("unsupported image encoding `rgb8`"), "{e}");
+        let mut short = img("mono8", 1, &[1, 2, 3]);
+        short.data.truncate(2);
+        assert!(image_to_bscan(&short)
+            .unwrap_err()
+            .contains("needs at least 3"));
+    }
 }
