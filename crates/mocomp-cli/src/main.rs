@@ -570,10 +570,10 @@ fn run_and_write(
         other => user(other),
     })?;
     pb.finish_and_clear();
-    if let (Some(r), Some(p)) = (recorder, record) {
-        let n = r.finish()?;
-        println!("  recorded {n} messages to {}", p.display());
-    }
+    let recorded = match (recorder, record) {
+        (Some(r), Some(p)) => Some((r.finish()?, p)),
+        _ => None,
+    };
     let wall = t0.elapsed().as_secs_f64();
     let write = |name: &str, data: &[u8]| -> Result<()> {
         let p = out.join(name);
@@ -625,5 +625,8 @@ fn run_and_write(
         "  wrote {}/{{timeseries.csv, scans.csv, metrics.json, plot.png, config.toml}}",
         out.display()
     );
+    if let Some((n, p)) = recorded {
+        println!("  recorded {n} messages to {}", p.display());
+    }
     Ok(())
 }
