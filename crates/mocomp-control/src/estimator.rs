@@ -34,7 +34,7 @@ const N: usize = CORE + MAX_BSCANS - 1;
 /// Kinematic / single-oscillator models in the bank.
 pub const KINEMATIC_MODELS: usize = 12;
 /// Harmonic-series (heartbeat) models in the bank.
-pub const SERIES_MODELS: usize = 5;
+pub const SERIES_MODELS: usize = 32;
 
 /// Parameters of the estimator.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -81,7 +81,11 @@ impl Default for EstimatorParams {
                 1.0e4, 1.0e6, 1.0e8, 1e4, 1e4, 1e4, 1e4, 1e4, 1e4, 1e6, 1e6, 1e6,
             ],
             period_s: [0.0, 0.0, 0.0, 5.0, 3.0, 2.0, 1.4, 1.0, 0.7, 5.0, 2.0, 1.0],
-            series_period_s: [0.75, 0.85, 0.95, 1.05, 1.2],
+            // Geometric grid over 0.6-1.5 s (100-40 beats per minute), 3 %
+            // apart: a heartbeat is then within 1.5 % of some model.
+            series_period_s: std::array::from_fn(|i| {
+                0.6 * (1.5f64 / 0.6).powf(i as f64 / (SERIES_MODELS - 1) as f64)
+            }),
             series_harmonic_psd: 30.0,
             series_offset_psd: 2000.0,
             score_forgetting: 0.95,
@@ -439,11 +443,10 @@ impl RetinaEstimator {
                 best.filter(|s| (s.1 - t_target).abs() <= 0.06 && plausible(s.0, s.1, s.2))
             {
                 for (i, kf) in kfs.iter().enumerate() {
-                    let bias = if b > 0 { kf.x[CORE + b - 1] } else { 0.0 };
-                    // Move the prediction to the sample's time with the
-                    // model's own velocity (a first-order correction).
-                    let v = dot(&self.models[i].vel(), &kf.x);
-                    let e = (preds[i] + v * (t - t_target)) - (z - bias);
+                    // Each model's prediction, made from its state at the
+                    // previous scan, for this sample's own time and B-scan.
+                    let x = kf.propagated(&self.models[i], (t - self.t_s).max(0.0));
+                    let e = dot(&self.models[i].h(b), &x) - z;
                     let e2 = if e.is_finite() { (e * e).min(1e6) } else { 1e6 };
                     self.score[i] = lambda * self.score[i] + e2;
                 }
@@ -591,6 +594,45 @@ mod tests {
             o.columns[b] = 700;
         }
         o
+    }
+
+    /// A cardiac pulse (three harmonics, 81 um, 1 Hz: the twin's seated
+    /// heartbeat without its beat-to-beat jitter), sampled at B5 times with
+    /// per-B-scan offsets and noise: the bank's heartbeat models lock on and
+    /// the change over the next 0.1 s is predicted within 3 um RMS (holding
+    /// the estimate would be off by ~37 um RMS). Regression test for model
+    /// scoring at each sample's own time and the dense period grid.
+    #[test]
+    fn predicts_a_heartbeat_pulse_a_tenth_of_a_second_ahead() {
+        let wave = |t: f64| {
+            let ph = std::f64::consts::TAU * t / 0.97;
+            81.0 * (0.8 * ph.sin() + 0.3 * (2.0 * ph - 0.6).sin() + 0.12 * (3.0 * ph - 1.2).sin())
+        };
+        let mut est = RetinaEstimator::new(EstimatorParams::default()).unwrap();
+        let mut rng = Rng::new(3);
+        let offsets = [0.0, 2.0, -1.5, 3.0, 0.5];
+        let (mut t0, mut e2, mut h2, mut n) = (0.0, 0.0, 0.0, 0.0);
+        let mut k = 0;
+        while t0 < 30.0 {
+            est.update(&obs(t0, &wave, &offsets, &mut rng));
+            let tn = t0 + 0.1;
+            if k > 90 {
+                let now = est.predict(tn).unwrap().0;
+                let fut = est.predict(tn + 0.1).unwrap().0;
+                e2 += ((fut - now) - (wave(tn + 0.1) - wave(tn))).powi(2);
+                h2 += (wave(tn + 0.1) - wave(tn)).powi(2);
+                n += 1.0;
+            }
+            k += 1;
+            // Irregular B5 periods: 0.10-0.13 s.
+            t0 += 0.1 + 0.03 * rng.range(0.0, 1.0);
+        }
+        let (e, h) = ((e2 / n).sqrt(), (h2 / n).sqrt());
+        assert!(h > 30.0, "the test signal moves: {h}");
+        assert!(
+            e < 3.0,
+            "0.1 s-ahead change error {e:.2} um RMS (holding: {h:.2})"
+        );
     }
 
     #[test]

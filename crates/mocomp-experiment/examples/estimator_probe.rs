@@ -13,7 +13,12 @@ fn main() {
         .nth(1)
         .unwrap_or_else(|| "paper-fig4a".into());
     let q: Option<f64> = std::env::args().nth(2).and_then(|s| s.parse().ok());
-    let cfg = mocomp_experiment::presets::preset(&name).expect("preset");
+    let cfg = if name.ends_with(".toml") {
+        let text = std::fs::read_to_string(&name).expect("config file");
+        mocomp_experiment::ExperimentConfig::from_toml(&text).expect("config")
+    } else {
+        mocomp_experiment::presets::preset(&name).expect("preset")
+    };
     let g = cfg.twin.geometry;
     let seed: u64 = std::env::var("SEED")
         .ok()
@@ -43,6 +48,18 @@ fn main() {
         for (i, x) in v.split(',').enumerate().take(mocomp_control::SERIES_MODELS) {
             p.series_period_s[i] = x.parse().expect("SERIES_PERIODS: numbers");
         }
+    }
+    if let Some(f) = std::env::var("SCORE_FORGETTING")
+        .ok()
+        .and_then(|s| s.parse().ok())
+    {
+        p.score_forgetting = f;
+    }
+    if let Some(h) = std::env::var("SCORE_HORIZON")
+        .ok()
+        .and_then(|s| s.parse().ok())
+    {
+        p.score_horizon_s = h;
     }
     let mut est = RetinaEstimator::new(p).unwrap();
     let (mut v2, mut vworst) = (0.0, 0.0f64);
