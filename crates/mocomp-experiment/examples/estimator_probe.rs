@@ -85,7 +85,7 @@ fn main() {
             let truth = twin.truth().ilm_under_tip_um;
             let zb = *z0.get_or_insert(truth - est.predict(t).unwrap().0);
             let e = est.predict(t).unwrap().0 + zb - truth;
-            if std::env::var("TRACE").is_ok() && scan.seq.is_multiple_of(10) {
+            if std::env::var("TRACE").is_ok() && (scan.seq.is_multiple_of(10) || t < 3.0) {
                 println!(
                     "{t:.2} truth {truth:.1} est {:.1} model {}",
                     est.predict(t).unwrap().0 + zb,
