@@ -527,6 +527,11 @@ impl LoopEvent {
 /// Watches a run as it happens (a recorder). Errors stop the run: a
 /// recording is never truncated silently.
 pub trait LoopObserver {
+    /// Whether this observer wants events at all (lets the runner skip
+    /// building them: no allocation or prediction per scan for nothing).
+    fn active(&self) -> bool {
+        true
+    }
     fn trial_start(&mut self, _t: &TrialStart) -> Result<(), ExperimentError> {
         Ok(())
     }
@@ -545,4 +550,8 @@ pub trait LoopObserver {
 
 /// Observes nothing.
 pub struct NoObserver;
-impl LoopObserver for NoObserver {}
+impl LoopObserver for NoObserver {
+    fn active(&self) -> bool {
+        false
+    }
+}

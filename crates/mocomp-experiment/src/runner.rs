@@ -552,16 +552,18 @@ fn run_trial(
             }
             command = step.command;
             deliver(&mut twin, &mut faults, t, command)?;
-            observer.event(&LoopEvent::Scan {
-                trial,
-                t_s: t,
-                seq: m.seq,
-                robot,
-                tampered,
-                measurement: Box::new(m),
-                command,
-                predicted_um: lp.controller().retina_prediction_um(t),
-            })?;
+            if observer.active() {
+                observer.event(&LoopEvent::Scan {
+                    trial,
+                    t_s: t,
+                    seq: m.seq,
+                    robot,
+                    tampered,
+                    measurement: Box::new(m),
+                    command,
+                    predicted_um: lp.controller().retina_prediction_um(t),
+                })?;
+            }
             pending_event = Some((m.seq, m.ilm_median_um));
             out.scans.push(ScanEvent {
                 trial,
@@ -582,13 +584,15 @@ fn run_trial(
                 command = v;
                 deliver(&mut twin, &mut faults, t, v)?;
             }
-            observer.event(&LoopEvent::Tick {
-                trial,
-                t_s: t,
-                robot,
-                command: sent,
-                predicted_um: lp.controller().retina_prediction_um(t),
-            })?;
+            if observer.active() {
+                observer.event(&LoopEvent::Tick {
+                    trial,
+                    t_s: t,
+                    robot,
+                    command: sent,
+                    predicted_um: lp.controller().retina_prediction_um(t),
+                })?;
+            }
         }
         let truth = twin.truth();
         let end = lp.end_step(t);
