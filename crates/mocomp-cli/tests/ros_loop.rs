@@ -7,6 +7,7 @@ mod common;
 
 use common::tmp;
 use mocomp_ros::msg::{Float64, Header, Image, RosString, Time, Vector3};
+use mocomp_ros::testing::{free_port, master};
 use mocomp_ros::{Node, NodeOptions};
 use std::path::Path;
 use std::process::{Child, Command, Stdio};
@@ -22,41 +23,6 @@ impl Drop for Proc {
         let _ = self.0.kill();
         let _ = self.0.wait();
     }
-}
-
-fn free_port() -> u16 {
-    std::net::TcpListener::bind("127.0.0.1:0")
-        .unwrap()
-        .local_addr()
-        .unwrap()
-        .port()
-}
-
-/// A master on a free port, or `None` when ROS is absent and skipped.
-fn master() -> Option<(Proc, String)> {
-    if std::env::var("MOCOMP_SKIP_ROS").is_ok_and(|v| v == "1") {
-        eprintln!("MOCOMP_SKIP_ROS=1: skipping the ROS loop test");
-        return None;
-    }
-    let port = free_port();
-    let child = Command::new("rosmaster")
-        .args(["--core", "-p", &port.to_string()])
-        .stdout(Stdio::null())
-        .stderr(Stdio::null())
-        .spawn()
-        .expect(
-            "rosmaster not found: install Debian's ros-core (see .ci/run) or set MOCOMP_SKIP_ROS=1",
-        );
-    let p = Proc(child);
-    let uri = format!("http://127.0.0.1:{port}/");
-    let t0 = Instant::now();
-    while t0.elapsed() < Duration::from_secs(20) {
-        if Node::new(NodeOptions::new(&uri, "/probe")).is_ok() {
-            return Some((p, uri));
-        }
-        std::thread::sleep(Duration::from_millis(100));
-    }
-    panic!("rosmaster did not come up on {uri}");
 }
 
 fn spawn(args: &[&str], uri: &str, log: &Path) -> Proc {
@@ -119,7 +85,8 @@ kind = "classical"
 #[test]
 fn twin_node_and_node_close_the_loop_over_a_real_master() {
     let _g = SERIAL.lock().unwrap_or_else(|p| p.into_inner());
-    let Some((_m, uri)) = master() else { return };
+    let Some(m) = master() else { return };
+    let uri = m.uri.clone();
     let d = tmp("ros_loop");
     let cfg = d.join("loop.toml");
     std::fs::write(&cfg, CONFIG).unwrap();
@@ -308,7 +275,8 @@ fn now_s() -> f64 {
 #[test]
 fn bad_input_never_crashes_the_node_or_moves_the_robot() {
     let _g = SERIAL.lock().unwrap_or_else(|p| p.into_inner());
-    let Some((_m, uri)) = master() else { return };
+    let Some(m) = master() else { return };
+    let uri = m.uri.clone();
     let d = tmp("ros_bad_input");
     let cfg = d.join("loop.toml");
     std::fs::write(&cfg, CONFIG).unwrap();
@@ -404,7 +372,8 @@ fn bad_input_never_crashes_the_node_or_moves_the_robot() {
 #[test]
 fn a_pose_that_stops_arriving_makes_the_supervisor_hold() {
     let _g = SERIAL.lock().unwrap_or_else(|p| p.into_inner());
-    let Some((_m, uri)) = master() else { return };
+    let Some(m) = master() else { return };
+    let uri = m.uri.clone();
     let d = tmp("ros_pose_lost");
     let cfg = d.join("loop.toml");
     std::fs::write(&cfg, CONFIG).unwrap();

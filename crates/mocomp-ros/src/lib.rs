@@ -12,6 +12,7 @@
 pub mod msg;
 pub mod node;
 pub mod tcpros;
+pub mod testing;
 pub mod xmlrpc;
 
 pub use msg::RosMessage;

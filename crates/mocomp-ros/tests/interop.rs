@@ -4,58 +4,10 @@
 //! Without ROS installed these tests fail unless `MOCOMP_SKIP_ROS=1`.
 
 use mocomp_ros::msg::{Header, Image, RosString, Time, Vector3};
+use mocomp_ros::testing::{free_port, master};
 use mocomp_ros::{Node, NodeOptions, RosError};
-use std::process::{Child, Command, Stdio};
+use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
-
-struct Master {
-    child: Child,
-    uri: String,
-}
-
-impl Drop for Master {
-    fn drop(&mut self) {
-        let _ = self.child.kill();
-        let _ = self.child.wait();
-    }
-}
-
-fn free_port() -> u16 {
-    std::net::TcpListener::bind("127.0.0.1:0")
-        .unwrap()
-        .local_addr()
-        .unwrap()
-        .port()
-}
-
-/// Starts `rosmaster --core` on a free loopback port; `None` when ROS is
-/// absent and the caller opted out.
-fn master() -> Option<Master> {
-    if std::env::var("MOCOMP_SKIP_ROS").is_ok_and(|v| v == "1") {
-        eprintln!("MOCOMP_SKIP_ROS=1: skipping the ROS interop test");
-        return None;
-    }
-    let port = free_port();
-    let mut child = Command::new("rosmaster")
-        .args(["--core", "-p", &port.to_string()])
-        .stdout(Stdio::null())
-        .stderr(Stdio::null())
-        .spawn()
-        .expect(
-            "rosmaster not found: install Debian's ros-core (see .ci/run) or set MOCOMP_SKIP_ROS=1",
-        );
-    let uri = format!("http://127.0.0.1:{port}/");
-    let t0 = Instant::now();
-    while t0.elapsed() < Duration::from_secs(20) {
-        if Node::new(NodeOptions::new(&uri, "/probe")).is_ok() {
-            return Some(Master { child, uri });
-        }
-        std::thread::sleep(Duration::from_millis(100));
-    }
-    let _ = child.kill();
-    let _ = child.wait();
-    panic!("rosmaster did not come up on {uri}");
-}
 
 fn wait_until(mut f: impl FnMut() -> bool, secs: u64) -> bool {
     let t0 = Instant::now();
