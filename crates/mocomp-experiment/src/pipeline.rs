@@ -68,11 +68,6 @@ impl Perception {
         }
     }
 
-    /// Whether the segmenter reads pixels (the oracle reads ground truth).
-    pub fn needs_pixels(&self) -> bool {
-        self.segmenter.needs_pixels()
-    }
-
     /// Measures one B5-scan. `tamper` may alter the label maps before the
     /// surfaces are extracted (fault injection) and says whether it did.
     pub fn measure(
@@ -89,11 +84,6 @@ impl Perception {
             self.analyzer
                 .analyze_timed(&self.surfaces, scan.seq, scan.t_mid_s(), &scan.t_bscan_s);
         Ok((m, tampered))
-    }
-
-    /// The label maps of the last measured scan.
-    pub fn labels(&self) -> &[LabelMap] {
-        &self.labels
     }
 }
 

@@ -97,8 +97,6 @@ fn put_bytes(out: &mut Vec<u8>, v: &[u8]) {
     out.extend_from_slice(v);
 }
 
-const SEP: &str =
-    "\n================================================================================\nMSG: ";
 macro_rules! header_def {
     () => {
         "uint32 seq\ntime stamp\nstring frame_id\n"
@@ -432,8 +430,10 @@ impl RosMessage for RosString {
     }
 }
 
-/// The separator between a definition and its dependencies.
-pub const DEFINITION_SEPARATOR: &str = SEP;
+/// The separator between a definition and its dependencies (spelled out in
+/// the `concat!`s above, which cannot use a constant).
+pub const DEFINITION_SEPARATOR: &str =
+    "\n================================================================================\nMSG: ";
 
 #[cfg(test)]
 mod tests {
