@@ -29,12 +29,19 @@ use mocomp_perception::{RetinaObservation, MAX_BSCANS};
 use serde::{Deserialize, Serialize};
 
 /// Motion states (the rest are the per-B-scan offsets).
-const CORE: usize = 8;
+const CORE: usize = 9;
 const N: usize = CORE + MAX_BSCANS - 1;
 /// Kinematic / single-oscillator models in the bank.
 pub const KINEMATIC_MODELS: usize = 12;
 /// Harmonic-series (heartbeat) models in the bank.
 pub const SERIES_MODELS: usize = 32;
+/// Index of the phase-tracking pulse model (the last in the bank).
+const PULSE: usize = KINEMATIC_MODELS + SERIES_MODELS;
+/// The pulse model is (re-)seeded from the best harmonic-series model once
+/// the bank has scored this many scans, and at most this often.
+const PULSE_SEED_SCANS: u32 = 20;
+/// Pulse periods outside this range (s) mean the tracker lost the beat.
+const PULSE_PERIOD_RANGE_S: (f64, f64) = (0.3, 3.0);
 
 /// Parameters of the estimator.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -56,6 +63,15 @@ pub struct EstimatorParams {
     pub series_harmonic_psd: f64,
     /// White-acceleration PSD of the series models' offset, um^2/s^3.
     pub series_offset_psd: f64,
+    /// Pulse model: random-walk PSD of the beat rate, rad^2/s^3 (heart-rate
+    /// variability: a 5 % beat-to-beat change of a 1 Hz beat is ~0.3 rad/s
+    /// per beat).
+    pub pulse_rate_psd: f64,
+    /// Pulse model: white phase-noise PSD, rad^2/s.
+    pub pulse_phase_psd: f64,
+    /// Pulse model: random-walk PSD of the waveform's harmonic
+    /// coefficients, um^2/s (beat-to-beat amplitude and shape changes).
+    pub pulse_shape_psd: f64,
     /// Per-scan forgetting factor of the models' prediction scores.
     pub score_forgetting: f64,
     /// Horizon over which the models' predictions are scored, s.
@@ -88,6 +104,9 @@ impl Default for EstimatorParams {
             }),
             series_harmonic_psd: 30.0,
             series_offset_psd: 2000.0,
+            pulse_rate_psd: 1.0,
+            pulse_phase_psd: 1e-4,
+            pulse_shape_psd: 1.0,
             score_forgetting: 0.95,
             score_horizon_s: 0.15,
             meas_sd_um: 0.5,
@@ -126,6 +145,9 @@ impl EstimatorParams {
             0.0,
             1e9,
         )?;
+        check("estimator.pulse_rate_psd", self.pulse_rate_psd, 0.0, 1e4)?;
+        check("estimator.pulse_phase_psd", self.pulse_phase_psd, 0.0, 1e4)?;
+        check("estimator.pulse_shape_psd", self.pulse_shape_psd, 0.0, 1e9)?;
         check(
             "estimator.score_forgetting",
             self.score_forgetting,
@@ -154,6 +176,12 @@ enum Kind {
     /// `[o, o', p1, q1, p2, q2, p3, q3]`: offset with velocity, plus three
     /// harmonics of `w` rotating as `(p, q)` pairs; `r = o + p1 + p2 + p3`.
     Series,
+    /// `[o, o', phi, w, A, c2, s2, c3, s3]`: offset with velocity plus a
+    /// pulse of learnt shape at a tracked phase and rate (extended Kalman):
+    /// `r = o + A sin phi + sum_k (c_k cos k phi + s_k sin k phi)`, k = 2, 3.
+    /// One phase drives every harmonic, so a beat that comes early or late
+    /// is one state to correct, not six.
+    Pulse,
 }
 
 #[derive(Debug, Clone, Copy)]
@@ -163,14 +191,17 @@ struct Model {
     w: f64,
     /// Kinematic: jerk PSD. Series: harmonic-state PSD.
     q: f64,
-    /// Series: offset acceleration PSD.
+    /// Series, pulse: offset acceleration PSD.
     qo: f64,
+    /// Pulse: rate random-walk and phase PSDs.
+    qr: f64,
+    qp: f64,
     qb: f64,
 }
 
 impl Model {
-    /// Readout of the retina's displacement.
-    fn pos(&self) -> [f64; N] {
+    /// Linear readout of the displacement (kinematic and series models).
+    fn pos_lin(&self) -> [f64; N] {
         let mut c = [0.0; N];
         c[0] = 1.0;
         if self.kind == Kind::Series {
@@ -180,21 +211,62 @@ impl Model {
         }
         c
     }
-    /// Readout of the retina's velocity.
-    fn vel(&self) -> [f64; N] {
-        let mut c = [0.0; N];
-        c[1] = 1.0;
-        if self.kind == Kind::Series {
-            // d p_k / dt = -k w q_k.
-            c[3] = -self.w;
-            c[5] = -2.0 * self.w;
-            c[7] = -3.0 * self.w;
+    /// Pulse waveform at `x`'s phase: value and derivative by phase.
+    fn pulse_wave(x: &[f64; N]) -> (f64, f64) {
+        let phi = x[2];
+        let (s1, c1) = phi.sin_cos();
+        let (s2, c2) = (2.0 * phi).sin_cos();
+        let (s3, c3) = (3.0 * phi).sin_cos();
+        let v = x[4] * s1 + x[5] * c2 + x[6] * s2 + x[7] * c3 + x[8] * s3;
+        let d = x[4] * c1 + 2.0 * (x[6] * c2 - x[5] * s2) + 3.0 * (x[8] * c3 - x[7] * s3);
+        (v, d)
+    }
+    /// Displacement of the retina in state `x`.
+    fn pos_at(&self, x: &[f64; N]) -> f64 {
+        match self.kind {
+            Kind::Pulse => x[0] + Self::pulse_wave(x).0,
+            _ => dot(&self.pos_lin(), x),
         }
+    }
+    /// Velocity of the retina in state `x`.
+    fn vel_at(&self, x: &[f64; N]) -> f64 {
+        match self.kind {
+            Kind::Kinematic => x[1],
+            // d p_k / dt = -k w q_k.
+            Kind::Series => x[1] - self.w * (x[3] + 2.0 * x[5] + 3.0 * x[7]),
+            Kind::Pulse => x[1] + x[3] * Self::pulse_wave(x).1,
+        }
+    }
+    /// Jacobian of the displacement readout at `x`.
+    fn pos_jac(&self, x: &[f64; N]) -> [f64; N] {
+        if self.kind != Kind::Pulse {
+            return self.pos_lin();
+        }
+        let phi = x[2];
+        let mut c = [0.0; N];
+        c[0] = 1.0;
+        c[2] = Self::pulse_wave(x).1;
+        c[4] = phi.sin();
+        let (s2, c2) = (2.0 * phi).sin_cos();
+        let (s3, c3) = (3.0 * phi).sin_cos();
+        c[5] = c2;
+        c[6] = s2;
+        c[7] = c3;
+        c[8] = s3;
         c
     }
-    /// Measurement vector of a B-scan-`b` sample.
-    fn h(&self, b: usize) -> [f64; N] {
-        let mut h = self.pos();
+    /// Predicted sample of B-scan `b` in state `x`.
+    fn meas(&self, x: &[f64; N], b: usize) -> f64 {
+        let bias = if b > 0 && CORE + b - 1 < N {
+            x[CORE + b - 1]
+        } else {
+            0.0
+        };
+        self.pos_at(x) + bias
+    }
+    /// Measurement Jacobian of a B-scan-`b` sample at `x`.
+    fn h(&self, x: &[f64; N], b: usize) -> [f64; N] {
+        let mut h = self.pos_jac(x);
         if b > 0 && CORE + b - 1 < N {
             h[CORE + b - 1] = 1.0;
         }
@@ -228,6 +300,10 @@ impl ProcessModel<N> for Model {
                 f[0][1] = dt;
                 f[0][2] = 0.5 * dt * dt;
                 f[1][2] = dt;
+            }
+            Kind::Pulse => {
+                f[0][1] = dt;
+                f[2][3] = dt;
             }
             Kind::Series => {
                 f[0][1] = dt;
@@ -269,6 +345,21 @@ impl ProcessModel<N> for Model {
                     row[i] = q * dt;
                 }
             }
+            Kind::Pulse => {
+                let qo = self.qo;
+                m[0][0] = qo * dt.powi(3) / 3.0;
+                m[0][1] = qo * dt * dt / 2.0;
+                m[1][0] = m[0][1];
+                m[1][1] = qo * dt;
+                let qr = self.qr;
+                m[2][2] = self.qp * dt + qr * dt.powi(3) / 3.0;
+                m[2][3] = qr * dt * dt / 2.0;
+                m[3][2] = m[2][3];
+                m[3][3] = qr * dt;
+                for (i, row) in m.iter_mut().enumerate().take(CORE).skip(4) {
+                    row[i] = q * dt;
+                }
+            }
         }
         for (i, row) in m.iter_mut().enumerate().skip(CORE) {
             row[i] = self.qb * dt;
@@ -286,8 +377,8 @@ pub struct ScanUpdate {
     pub initialised: bool,
 }
 
-/// Models in the bank (see `jerk_psd`).
-pub const MODELS: usize = KINEMATIC_MODELS + SERIES_MODELS;
+/// Models in the bank: kinematic, harmonic-series, and one pulse tracker.
+pub const MODELS: usize = KINEMATIC_MODELS + SERIES_MODELS + 1;
 
 /// The retinal motion estimator (see the module docs): a bank of
 /// [`MODELS`] filters that differ only in their jerk PSD; the one with the
@@ -303,6 +394,13 @@ pub struct RetinaEstimator {
     best: usize,
     t_s: f64,
     rejected_scans: u32,
+    /// Whether the pulse model has been seeded (it is not scored, updated
+    /// or chosen before).
+    pulse_active: bool,
+    /// Scans since the bank was (re-)initialised, and since the pulse
+    /// model was seeded.
+    scans: u32,
+    pulse_age: u32,
 }
 
 impl RetinaEstimator {
@@ -322,35 +420,62 @@ impl RetinaEstimator {
                         },
                         q: p.jerk_psd[i],
                         qo: 0.0,
+                        qr: 0.0,
+                        qp: 0.0,
                         qb: p.offset_psd,
                     }
-                } else {
+                } else if i < PULSE {
                     Model {
                         kind: Kind::Series,
                         w: std::f64::consts::TAU / p.series_period_s[i - KINEMATIC_MODELS],
                         q: p.series_harmonic_psd,
                         qo: p.series_offset_psd,
+                        qr: 0.0,
+                        qp: 0.0,
+                        qb: p.offset_psd,
+                    }
+                } else {
+                    Model {
+                        kind: Kind::Pulse,
+                        w: 0.0,
+                        q: p.pulse_shape_psd,
+                        qo: p.series_offset_psd,
+                        qr: p.pulse_rate_psd,
+                        qp: p.pulse_phase_psd,
                         qb: p.offset_psd,
                     }
                 }
             }),
             kf: None,
-            score: [0.0; MODELS],
+            score: Self::fresh_scores(),
             pending_preds: None,
             best: 0,
             t_s: f64::NAN,
             rejected_scans: 0,
+            pulse_active: false,
+            scans: 0,
+            pulse_age: 0,
         })
+    }
+
+    /// Scores of a fresh bank: the unseeded pulse model cannot be chosen.
+    fn fresh_scores() -> [f64; MODELS] {
+        let mut s = [0.0; MODELS];
+        s[PULSE] = f64::INFINITY;
+        s
     }
 
     /// Forgets everything.
     pub fn reset(&mut self) {
         self.kf = None;
         self.pending_preds = None;
-        self.score = [0.0; MODELS];
+        self.score = Self::fresh_scores();
         self.best = 0;
         self.t_s = f64::NAN;
         self.rejected_scans = 0;
+        self.pulse_active = false;
+        self.scans = 0;
+        self.pulse_age = 0;
     }
 
     /// Whether the filter has been initialised.
@@ -401,6 +526,8 @@ impl RetinaEstimator {
                     var[1] = 150.0f64.powi(2);
                     var[2] = 2000.0f64.powi(2);
                 }
+                // Seeded later from a series model (`seed_pulse`).
+                Kind::Pulse => {}
                 Kind::Series => {
                     var[1] = 50.0f64.powi(2);
                     for v in var.iter_mut().take(CORE).skip(2) {
@@ -411,9 +538,64 @@ impl RetinaEstimator {
             Kalman::new(x, var)
         });
         self.kf = Some(kfs);
-        self.score = [0.0; MODELS];
+        self.score = Self::fresh_scores();
         self.pending_preds = None;
         self.t_s = t;
+        self.pulse_active = false;
+        self.scans = 0;
+        self.pulse_age = 0;
+    }
+
+    /// Seeds the pulse model from series model `s`: each harmonic `k` of a
+    /// series model is `R_k cos(psi_k)` with `psi_k` rotating at `k w`; the
+    /// pulse writes the fundamental as `A sin(phi)` (`A = R_1`,
+    /// `phi = psi_1 + pi/2`) and harmonic `k` relative to `k phi`. The
+    /// offset, the B-scan offsets and their covariances are copied; the
+    /// pulse's own states start with a few um / a few % of uncertainty.
+    fn seed_pulse(&mut self, s: usize) {
+        let Some(kfs) = self.kf.as_mut() else {
+            return;
+        };
+        let src = kfs[s];
+        let w = self.models[s].w;
+        let (p1, q1) = (src.x[2], src.x[3]);
+        let phi = (q1.atan2(p1) + std::f64::consts::FRAC_PI_2).rem_euclid(std::f64::consts::TAU);
+        let mut x = src.x;
+        x[2] = phi;
+        x[3] = w;
+        x[4] = p1.hypot(q1);
+        for k in 2..=3 {
+            let (p, q) = (src.x[2 * k], src.x[2 * k + 1]);
+            let d = q.atan2(p) - k as f64 * phi;
+            let r = p.hypot(q);
+            x[2 * k + 1] = r * d.cos();
+            x[2 * k + 2] = -r * d.sin();
+        }
+        let keep = |i: usize| !(2..CORE).contains(&i);
+        let mut pm = [[0.0; N]; N];
+        for (i, row) in pm.iter_mut().enumerate() {
+            for (j, v) in row.iter_mut().enumerate() {
+                if keep(i) && keep(j) {
+                    *v = src.p[i][j];
+                }
+            }
+        }
+        pm[2][2] = 0.1f64.powi(2);
+        pm[3][3] = (0.03 * w).powi(2);
+        for (i, row) in pm.iter_mut().enumerate().take(CORE).skip(4) {
+            row[i] = 3.0f64.powi(2);
+        }
+        kfs[PULSE] = Kalman { x, p: pm };
+        self.score[PULSE] = self.score[s];
+        self.pulse_active = true;
+        self.pulse_age = 0;
+    }
+
+    /// Whether a pulse state still describes a beat (finite, rate in range).
+    fn pulse_sane(x: &[f64; N]) -> bool {
+        let (lo, hi) = PULSE_PERIOD_RANGE_S;
+        let tau = std::f64::consts::TAU;
+        x.iter().all(|v| v.is_finite()) && x[3] >= tau / hi && x[3] <= tau / lo
     }
 
     /// Folds in one scan's samples (in acquisition order).
@@ -435,7 +617,7 @@ impl RetinaEstimator {
             let plausible = |b: usize, t: f64, z: f64| {
                 let kf = &kfs[in_use];
                 let bias = if b > 0 { kf.x[CORE + b - 1] } else { 0.0 };
-                let v = dot(&self.models[in_use].vel(), &kf.x);
+                let v = self.models[in_use].vel_at(&kf.x);
                 ((preds[in_use] + v * (t - t_target)) - (z - bias)).abs()
                     <= 4.0 * self.p.gate_floor_um
             };
@@ -443,10 +625,13 @@ impl RetinaEstimator {
                 best.filter(|s| (s.1 - t_target).abs() <= 0.06 && plausible(s.0, s.1, s.2))
             {
                 for (i, kf) in kfs.iter().enumerate() {
+                    if i == PULSE && !self.pulse_active {
+                        continue;
+                    }
                     // Each model's prediction, made from its state at the
                     // previous scan, for this sample's own time and B-scan.
                     let x = kf.propagated(&self.models[i], (t - self.t_s).max(0.0));
-                    let e = dot(&self.models[i].h(b), &x) - z;
+                    let e = self.models[i].meas(&x, b) - z;
                     let e2 = if e.is_finite() { (e * e).min(1e6) } else { 1e6 };
                     self.score[i] = lambda * self.score[i] + e2;
                 }
@@ -470,18 +655,36 @@ impl RetinaEstimator {
             // true motion that one model did not expect is still followed.
             let dt = t - self.t_s;
             let mut ok = false;
+            let active = self.pulse_active;
             for (i, kf) in kfs.iter_mut().enumerate() {
-                kf.predict(&self.models[i], dt);
-                let (nu, sd) = kf.innovation(&self.models[i].h(b), z, r);
+                if i == PULSE && !active {
+                    continue;
+                }
+                let m = &self.models[i];
+                kf.predict(m, dt);
+                let nu = z - m.meas(&kf.x, b);
+                let sd = kf.innovation_sd(&m.h(&kf.x, b), r);
                 if nu.is_finite() && (nu.abs() <= gate * sd || nu.abs() <= self.p.gate_floor_um) {
                     ok = true;
                 }
             }
             for (i, kf) in kfs.iter_mut().enumerate() {
-                if ok {
-                    kf.update(&self.models[i].h(b), z, r, f64::INFINITY, f64::INFINITY);
+                if i == PULSE && !active {
+                    continue;
                 }
-                if !kf.is_finite() {
+                if ok {
+                    let m = &self.models[i];
+                    let nu = z - m.meas(&kf.x, b);
+                    kf.update_linearised(&m.h(&kf.x, b), nu, r);
+                }
+                if i == PULSE {
+                    kf.x[2] = kf.x[2].rem_euclid(std::f64::consts::TAU);
+                    if !Self::pulse_sane(&kf.x) || !kf.is_finite() {
+                        // Lost the beat: drop it until it is seeded again.
+                        self.pulse_active = false;
+                        self.score[PULSE] = f64::INFINITY;
+                    }
+                } else if !kf.is_finite() {
                     pending_init = true;
                 }
             }
@@ -492,11 +695,31 @@ impl RetinaEstimator {
                 u.rejected += 1;
             }
         }
+        if self.kf.is_some() {
+            self.scans = self.scans.saturating_add(1);
+            self.pulse_age = self.pulse_age.saturating_add(1);
+            // Seed the pulse model from the best heartbeat model once the
+            // bank prefers a heartbeat, and again when it falls behind it.
+            let series = KINEMATIC_MODELS..PULSE;
+            let best_series = series
+                .clone()
+                .min_by(|&a, &b| self.score[a].total_cmp(&self.score[b]))
+                .unwrap_or(KINEMATIC_MODELS);
+            let behind = !self.pulse_active
+                || (self.pulse_age >= PULSE_SEED_SCANS
+                    && self.score[PULSE] > 1.5 * self.score[best_series]);
+            if self.scans >= PULSE_SEED_SCANS
+                && behind
+                && (series.contains(&self.best) || self.best == PULSE)
+            {
+                self.seed_pulse(best_series);
+            }
+        }
         if let Some(kfs) = self.kf.as_ref() {
             let h = self.p.score_horizon_s;
             let preds: [f64; MODELS] = std::array::from_fn(|i| {
                 let x = kfs[i].propagated(&self.models[i], h);
-                dot(&self.models[i].pos(), &x)
+                self.models[i].pos_at(&x)
             });
             self.pending_preds = Some((self.t_s + h, preds));
         }
@@ -519,9 +742,13 @@ impl RetinaEstimator {
                     first = false;
                 } else if let Some(kfs) = self.kf.as_mut() {
                     for (i, kf) in kfs.iter_mut().enumerate() {
-                        let h = self.models[i].h(b);
-                        kf.predict(&self.models[i], t - self.t_s);
-                        kf.update(&h, z, r, f64::INFINITY, f64::INFINITY);
+                        if i == PULSE {
+                            continue; // not seeded after a re-initialisation
+                        }
+                        let m = &self.models[i];
+                        kf.predict(m, t - self.t_s);
+                        let nu = z - m.meas(&kf.x, b);
+                        kf.update_linearised(&m.h(&kf.x, b), nu, r);
                     }
                     self.t_s = t;
                 }
@@ -538,7 +765,7 @@ impl RetinaEstimator {
         let m = &self.models[self.best];
         let dt = (t_s - self.t_s).max(0.0);
         let x = kf.propagated(m, dt);
-        Some((dot(&m.pos(), &x), dot(&m.vel(), &x)))
+        Some((m.pos_at(&x), m.vel_at(&x)))
     }
 
     /// Like [`RetinaEstimator::predict`], but extrapolates only as far as
@@ -548,28 +775,84 @@ impl RetinaEstimator {
     pub fn predict_confident(&self, t_s: f64, sd_max_um: f64) -> Option<(f64, f64, bool)> {
         let kf = self.kf.as_ref()?[self.best];
         let m = &self.models[self.best];
-        let (cp, cv) = (m.pos(), m.vel());
         let dt = (t_s - self.t_s).max(0.0);
         let limit = sd_max_um * sd_max_um;
-        if kf.propagated_var_along(m, dt, &cp) <= limit {
+        // Variance of the (linearised) displacement readout after `h`.
+        let var_after = |h: f64| {
+            let x = kf.propagated(m, h);
+            kf.propagated_var_along(m, h, &m.pos_jac(&x))
+        };
+        if var_after(dt) <= limit {
             let x = kf.propagated(m, dt);
-            return Some((dot(&cp, &x), dot(&cv, &x), true));
+            return Some((m.pos_at(&x), m.vel_at(&x), true));
         }
         let mut ok = 0.0;
         let mut step = 0.01;
-        while step < dt && kf.propagated_var_along(m, step, &cp) <= limit {
+        while step < dt && var_after(step) <= limit {
             ok = step;
             step += 0.01;
         }
         let x = kf.propagated(m, ok);
-        Some((dot(&cp, &x), 0.0, false))
+        Some((m.pos_at(&x), 0.0, false))
+    }
+
+    /// Predicted displacement at `t0_s + (k + 1) dt_s` for each `k` of
+    /// `out`, extrapolated as far as the SD stays within `sd_max_um` and
+    /// held beyond (as [`RetinaEstimator::predict_confident`]). Returns
+    /// false when the filter is not initialised.
+    pub fn predict_path(&self, t0_s: f64, dt_s: f64, sd_max_um: f64, out: &mut [f64]) -> bool {
+        let Some(kfs) = self.kf.as_ref() else {
+            return false;
+        };
+        let kf = kfs[self.best];
+        let m = &self.models[self.best];
+        let start = (t0_s - self.t_s).max(0.0);
+        let end = start + dt_s * out.len() as f64;
+        let limit = sd_max_um * sd_max_um;
+        let var_after = |h: f64| {
+            let x = kf.propagated(m, h);
+            kf.propagated_var_along(m, h, &m.pos_jac(&x))
+        };
+        // Last offset (from the filter's time) still confident.
+        let conf = if var_after(end) <= limit {
+            end
+        } else {
+            let mut ok = 0.0;
+            let mut step = 0.01;
+            while step < end && var_after(step) <= limit {
+                ok = step;
+                step += 0.01;
+            }
+            ok
+        };
+        let f = m.transition(dt_s);
+        let mut x = kf.propagated(m, start.min(conf));
+        let held = m.pos_at(&kf.propagated(m, conf));
+        for (k, o) in out.iter_mut().enumerate() {
+            if start + dt_s * (k + 1) as f64 > conf {
+                // Hold the last confident displacement.
+                *o = held;
+                continue;
+            }
+            let mut y = [0.0; N];
+            for (yi, row) in y.iter_mut().zip(&f) {
+                *yi = row.iter().zip(&x).map(|(a, b)| a * b).sum();
+            }
+            x = y;
+            *o = m.pos_at(&x);
+        }
+        true
     }
 
     /// Standard deviation of the displacement estimate now (um).
     pub fn position_sd_um(&self) -> Option<f64> {
         let kf = self.kf.as_ref()?[self.best];
         let m = &self.models[self.best];
-        Some(kf.propagated_var_along(m, 0.0, &m.pos()).max(0.0).sqrt())
+        Some(
+            kf.propagated_var_along(m, 0.0, &m.pos_jac(&kf.x))
+                .max(0.0)
+                .sqrt(),
+        )
     }
 }
 
@@ -631,6 +914,62 @@ mod tests {
         assert!(h > 30.0, "the test signal moves: {h}");
         assert!(
             e < 3.0,
+            "0.1 s-ahead change error {e:.2} um RMS (holding: {h:.2})"
+        );
+    }
+
+    /// A pulse whose period changes from beat to beat (5 % SD, as heart
+    /// rate variability) is tracked by the phase-tracking pulse model: it
+    /// is the model in use most of the time, and the change over the next
+    /// 0.1 s is predicted within 6 um RMS (measured: 2.2 um; holding the
+    /// estimate instead: 28.6 um).
+    #[test]
+    fn tracks_a_pulse_whose_rate_varies_from_beat_to_beat() {
+        let mut rng = Rng::new(11);
+        // Beat boundaries with jittered periods; phase advances linearly
+        // within each beat.
+        let mut edges = vec![0.0];
+        while *edges.last().unwrap() < 40.0 {
+            let p = 0.95 * (1.0 + 0.05 * rng.normal());
+            edges.push(edges.last().unwrap() + p);
+        }
+        let phase = |t: f64| {
+            let i = edges.partition_point(|&e| e <= t).max(1) - 1;
+            std::f64::consts::TAU * (t - edges[i]) / (edges[i + 1] - edges[i])
+        };
+        let wave = |t: f64| {
+            let ph = phase(t);
+            60.0 * (0.8 * ph.sin() + 0.3 * (2.0 * ph - 0.6).sin() + 0.12 * (3.0 * ph - 1.2).sin())
+        };
+        let mut est = RetinaEstimator::new(EstimatorParams::default()).unwrap();
+        let offsets = [0.0, 2.0, -1.5, 3.0, 0.5];
+        let (mut t0, mut e2, mut h2, mut n, mut pulse) = (0.0, 0.0, 0.0, 0.0, 0.0);
+        let mut k = 0;
+        while t0 < 38.0 {
+            est.update(&obs(t0, &wave, &offsets, &mut rng));
+            let tn = t0 + 0.1;
+            if k > 90 {
+                let now = est.predict(tn).unwrap().0;
+                let fut = est.predict(tn + 0.1).unwrap().0;
+                e2 += ((fut - now) - (wave(tn + 0.1) - wave(tn))).powi(2);
+                h2 += (wave(tn + 0.1) - wave(tn)).powi(2);
+                n += 1.0;
+                if est.model_in_use() == PULSE {
+                    pulse += 1.0;
+                }
+            }
+            k += 1;
+            t0 += 0.1 + 0.03 * rng.range(0.0, 1.0);
+        }
+        let (e, h) = ((e2 / n).sqrt(), (h2 / n).sqrt());
+        assert!(h > 25.0, "the test signal moves: {h}");
+        assert!(
+            pulse / n > 0.5,
+            "pulse model in use {:.0} % of the time",
+            100.0 * pulse / n
+        );
+        assert!(
+            e < 6.0,
             "0.1 s-ahead change error {e:.2} um RMS (holding: {h:.2})"
         );
     }

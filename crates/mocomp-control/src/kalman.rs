@@ -132,6 +132,35 @@ impl<const N: usize> Kalman<N> {
         ph
     }
 
+    /// Innovation SD of a measurement with (linearised) readout `h`.
+    pub fn innovation_sd(&self, h: &[f64; N], r: f64) -> f64 {
+        let ph = self.ph(h);
+        let s: f64 = h.iter().zip(&ph).map(|(a, b)| a * b).sum::<f64>() + r;
+        s.max(0.0).sqrt()
+    }
+
+    /// Extended-Kalman measurement update: innovation `nu` (measurement
+    /// minus the nonlinear prediction) and the readout's Jacobian `h` at
+    /// the predicted state. Returns false (state unchanged) when the
+    /// innovation or its variance is not finite.
+    pub fn update_linearised(&mut self, h: &[f64; N], nu: f64, r: f64) -> bool {
+        let ph = self.ph(h);
+        let s: f64 = h.iter().zip(&ph).map(|(a, b)| a * b).sum::<f64>() + r;
+        if !(nu.is_finite() && s.is_finite() && s > 0.0) {
+            return false;
+        }
+        for i in 0..N {
+            self.x[i] += ph[i] / s * nu;
+        }
+        for i in 0..N {
+            for j in 0..N {
+                self.p[i][j] -= ph[i] * ph[j] / s;
+            }
+        }
+        self.symmetrise();
+        true
+    }
+
     /// Measurement update, rejected when the innovation exceeds both
     /// `gate_sigmas` standard deviations and `gate_floor` (absolute).
     pub fn update(

@@ -5,6 +5,7 @@ mod estimator;
 mod insertion;
 mod kalman;
 mod paper;
+mod planner;
 mod predictive;
 mod supervisor;
 
@@ -14,6 +15,7 @@ pub use estimator::{
 pub use insertion::{InsertionController, InsertionParams, InsertionState};
 pub use kalman::{Kalman, ProcessModel, Update};
 pub use paper::{PaperController, PaperParams};
+pub use planner::{Planner, PlannerModel, PLAN_STEPS};
 pub use predictive::{PredictiveController, PredictiveParams};
 pub use supervisor::{Reason, Supervisor, SupervisorParams};
 
@@ -72,7 +74,7 @@ pub trait Controller: Send {
     }
     /// The command actually sent to the robot (after the supervisor), so
     /// that dead reckoning uses what the robot was told.
-    fn sent(&mut self, _v: TipVelocity) {}
+    fn sent(&mut self, _now_s: f64, _v: TipVelocity) {}
 }
 
 pub(crate) fn check(name: &str, v: f64, lo: f64, hi: f64) -> Result<(), ControlError> {

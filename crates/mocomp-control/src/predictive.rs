@@ -24,6 +24,7 @@
 //!   registration drifts.
 
 use crate::estimator::{EstimatorParams, RetinaEstimator};
+use crate::planner::{Planner, PlannerModel, PLAN_STEPS};
 use crate::{check, ControlError, Controller};
 use mocomp_core::{TipPosition, TipVelocity, UM_PER_MM};
 use mocomp_perception::ScanMeasurement;
@@ -71,6 +72,19 @@ pub struct PredictiveParams {
     /// Add the predicted retinal velocity to the insertion controller's
     /// command while inserting.
     pub insertion_feedforward: bool,
+    /// Plan the command over the predicted goal with the acceleration limit
+    /// (receding horizon, `planner.rs`) instead of feedforward plus
+    /// proportional feedback.
+    pub planner: bool,
+    /// The robot model of the planner: command latency, s (the twin's
+    /// robot: ROS/TCP plus a servo cycle).
+    pub robot_latency_s: f64,
+    /// The robot model of the planner: velocity time constant, s.
+    pub robot_tau_s: f64,
+    /// Planner: weights along the plan fall off with this time constant, s.
+    pub plan_trust_s: f64,
+    /// Planner: cost of a full-acceleration step, um^2 (smoothness).
+    pub plan_accel_cost_um2: f64,
 }
 
 impl Default for PredictiveParams {
@@ -91,6 +105,11 @@ impl Default for PredictiveParams {
             ff_accel_weight: FFW,
             coast_sd_max_um: 15.0,
             insertion_feedforward: true,
+            planner: true,
+            robot_latency_s: 0.02,
+            robot_tau_s: 0.03,
+            plan_trust_s: 0.2,
+            plan_accel_cost_um2: 0.1,
         }
     }
 }
@@ -146,12 +165,32 @@ impl PredictiveParams {
             0.5,
         )?;
         check("controller.ff_accel_weight", self.ff_accel_weight, 0.0, 2.0)?;
+        check("controller.robot_latency_s", self.robot_latency_s, 0.0, 0.2)?;
+        check("controller.robot_tau_s", self.robot_tau_s, 1e-3, 1.0)?;
+        check("controller.plan_trust_s", self.plan_trust_s, 0.01, 10.0)?;
+        check(
+            "controller.plan_accel_cost_um2",
+            self.plan_accel_cost_um2,
+            0.0,
+            1e6,
+        )?;
         check(
             "controller.coast_sd_max_um",
             self.coast_sd_max_um,
             0.01,
             1e4,
         )
+    }
+
+    fn planner_model(&self) -> PlannerModel {
+        PlannerModel {
+            dt_s: self.command_period_s,
+            latency_s: self.robot_latency_s,
+            tau_s: self.robot_tau_s,
+            accel_max_um_per_s2: self.accel_max_mm_per_s2 * UM_PER_MM,
+            trust_s: self.plan_trust_s,
+            accel_cost_um2: self.plan_accel_cost_um2,
+        }
     }
 }
 
@@ -167,7 +206,16 @@ pub struct PredictiveController {
     last_robot: Option<TipPosition>,
     last_cmd_um_per_s: f64,
     last_t_s: f64,
+    planner: Planner,
+    /// Commands sent (time, um/s), newest last, for the robot model.
+    sent_log: [(f64, f64); LOG],
+    /// The robot model's actual velocity (um/s) at `model_t_s`.
+    model_v_um_per_s: f64,
+    model_t_s: f64,
 }
+
+/// Commands remembered for the robot model (covers its latency).
+const LOG: usize = 16;
 
 #[derive(Debug, Clone, Copy, PartialEq)]
 enum OuterRef {
@@ -190,7 +238,52 @@ impl PredictiveController {
             last_robot: None,
             last_cmd_um_per_s: 0.0,
             last_t_s: f64::NAN,
+            planner: Planner::new(p.planner_model()),
+            sent_log: [(f64::NEG_INFINITY, 0.0); LOG],
+            model_v_um_per_s: 0.0,
+            model_t_s: f64::NAN,
         })
+    }
+
+    /// The command the robot acts on at `t_s` (sent one latency earlier).
+    fn command_at(&self, t_s: f64) -> f64 {
+        let s = t_s - self.p.robot_latency_s;
+        self.sent_log
+            .iter()
+            .rev()
+            .find(|(t, _)| *t <= s + 1e-9)
+            .map_or(0.0, |x| x.1)
+    }
+
+    /// Advances the robot model's velocity to `now_s` (1st-order response
+    /// to the latency-delayed commands, in steps of at most 2 ms).
+    fn advance_model(&mut self, now_s: f64) {
+        if !self.model_t_s.is_finite() || now_s <= self.model_t_s {
+            self.model_t_s = if self.model_t_s.is_finite() {
+                self.model_t_s.max(now_s)
+            } else {
+                now_s
+            };
+            return;
+        }
+        let mut t = self.model_t_s.max(now_s - 1.0);
+        while t < now_s {
+            let h = (now_s - t).min(0.002);
+            let c = self.command_at(t + 0.5 * h);
+            let a = 1.0 - (-h / self.p.robot_tau_s).exp();
+            self.model_v_um_per_s += a * (c - self.model_v_um_per_s);
+            t += h;
+        }
+        self.model_t_s = now_s;
+    }
+
+    fn log_command(&mut self, now_s: f64, v: f64) {
+        if let Some(last) = self.sent_log.last_mut().filter(|l| l.0 == now_s) {
+            last.1 = v;
+            return;
+        }
+        self.sent_log.rotate_left(1);
+        self.sent_log[LOG - 1] = (now_s, v);
     }
 
     /// The estimator (read-only), e.g. for logging.
@@ -201,23 +294,59 @@ impl PredictiveController {
     /// The robot's tip depth now: the encoder, or dead reckoning from the
     /// last reading with the last command for a short while.
     fn robot_z(&mut self, now_s: f64, robot: Option<TipPosition>) -> Option<f64> {
+        let v = if self.p.planner {
+            self.model_v_um_per_s
+        } else {
+            self.last_cmd_um_per_s
+        };
         if let Some(r) = robot.filter(|r| r.z_um.is_finite() && r.t_s.is_finite()) {
             self.last_robot = Some(r);
-            return Some(r.z_um + self.last_cmd_um_per_s * (now_s - r.t_s).max(0.0));
+            return Some(r.z_um + v * (now_s - r.t_s).max(0.0));
         }
         let r = self.last_robot?;
         let age = now_s - r.t_s;
-        (age <= self.p.dead_reckon_max_s).then(|| r.z_um + self.last_cmd_um_per_s * age.max(0.0))
+        (age <= self.p.dead_reckon_max_s).then(|| r.z_um + v * age.max(0.0))
     }
 
     fn stop(&mut self, now_s: f64) -> TipVelocity {
         self.last_cmd_um_per_s = 0.0;
         self.last_t_s = now_s;
+        self.log_command(now_s, 0.0);
+        self.planner.reset();
         TipVelocity::ZERO
+    }
+
+    /// The planner's command (um/s) towards the goal `r(t) - k`, before
+    /// the integral term and the limits; `None` without a prediction.
+    fn planned(&mut self, now_s: f64, z_robot: f64, k: f64) -> Option<f64> {
+        let dt = self.p.command_period_s;
+        let mut goal = [0.0; PLAN_STEPS];
+        if !self
+            .est
+            .predict_path(now_s, dt, self.p.coast_sd_max_um, &mut goal)
+        {
+            return None;
+        }
+        for g in goal.iter_mut() {
+            *g -= k;
+        }
+        let d = self.planner.delay_steps();
+        let mut pending = [0.0; PLAN_STEPS];
+        for (i, p) in pending.iter_mut().enumerate().take(d) {
+            *p = self.command_at(now_s + dt * i as f64);
+        }
+        Some(self.planner.plan(
+            z_robot,
+            self.model_v_um_per_s,
+            &pending[..d],
+            self.last_cmd_um_per_s,
+            &goal,
+        ))
     }
 
     /// The velocity command at `now_s`.
     fn command(&mut self, now_s: f64, robot: Option<TipPosition>) -> TipVelocity {
+        self.advance_model(now_s);
         let Some(z_robot) = self.robot_z(now_s, robot) else {
             return self.stop(now_s);
         };
@@ -239,10 +368,50 @@ impl PredictiveController {
             0.0
         };
         let z_pred = z_robot + self.last_cmd_um_per_s * h;
-        let e = (r_h - k) - z_pred;
+        let e = if self.p.planner {
+            (r_now - k) - z_robot
+        } else {
+            (r_h - k) - z_pred
+        };
         if self.p.ki_per_s2 > 0.0 {
             let lim = self.p.integral_max_um_per_s / self.p.ki_per_s2;
             self.integral_um = (self.integral_um + e * dt).clamp(-lim, lim);
+        }
+        if self.p.planner {
+            // Plan on the command period's grid only: a scan arriving
+            // between two commands keeps the last one (a fresh plan for a
+            // full step would break the acceleration limit).
+            if dt < 0.75 * self.p.command_period_s && self.last_t_s.is_finite() {
+                self.last_t_s = now_s;
+                return TipVelocity {
+                    vx_mm_per_s: 0.0,
+                    vz_mm_per_s: self.last_cmd_um_per_s / UM_PER_MM,
+                };
+            }
+            let Some(u) = self.planned(now_s, z_robot, k) else {
+                return self.stop(now_s);
+            };
+            // The plan assumed a full step since the last command; after a
+            // shorter one, change the command only as fast as allowed.
+            let dv = self.p.accel_max_mm_per_s2 * UM_PER_MM * dt;
+            let u = u.clamp(self.last_cmd_um_per_s - dv, self.last_cmd_um_per_s + dv);
+            // No integral term: the plan starts from the last command and
+            // corrects the measured position error itself (an integral on
+            // top would integrate into the command twice).
+            let v = u.clamp(
+                -self.p.speed_max_mm_per_s * UM_PER_MM,
+                self.p.speed_max_mm_per_s * UM_PER_MM,
+            );
+            if !v.is_finite() {
+                return self.stop(now_s);
+            }
+            self.last_cmd_um_per_s = v;
+            self.last_t_s = now_s;
+            self.log_command(now_s, v);
+            return TipVelocity {
+                vx_mm_per_s: 0.0,
+                vz_mm_per_s: v / UM_PER_MM,
+            };
         }
         // Velocity feedforward: the acceleration term over the horizon is
         // weighted by `ff_accel_weight` (0: velocity now, 1: full
@@ -263,6 +432,7 @@ impl PredictiveController {
         }
         self.last_cmd_um_per_s = v;
         self.last_t_s = now_s;
+        self.log_command(now_s, v);
         TipVelocity {
             vx_mm_per_s: 0.0,
             vz_mm_per_s: v / UM_PER_MM,
@@ -351,9 +521,11 @@ impl Controller for PredictiveController {
         self.est.predict(now_s + self.p.horizon_s).map(|x| x.0)
     }
 
-    fn sent(&mut self, v: TipVelocity) {
+    fn sent(&mut self, now_s: f64, v: TipVelocity) {
         if v.vz_mm_per_s.is_finite() {
+            self.advance_model(now_s);
             self.last_cmd_um_per_s = v.vz_mm_per_s * UM_PER_MM;
+            self.log_command(now_s, self.last_cmd_um_per_s);
         }
     }
 
@@ -365,5 +537,9 @@ impl Controller for PredictiveController {
         self.last_robot = None;
         self.last_cmd_um_per_s = 0.0;
         self.last_t_s = f64::NAN;
+        self.planner.reset();
+        self.sent_log = [(f64::NEG_INFINITY, 0.0); LOG];
+        self.model_v_um_per_s = 0.0;
+        self.model_t_s = f64::NAN;
     }
 }

@@ -61,6 +61,15 @@ fn main() {
     {
         p.score_horizon_s = h;
     }
+    for (var, field) in [
+        ("PULSE_RATE", &mut p.pulse_rate_psd),
+        ("PULSE_PHASE", &mut p.pulse_phase_psd),
+        ("PULSE_SHAPE", &mut p.pulse_shape_psd),
+    ] {
+        if let Some(v) = std::env::var(var).ok().and_then(|s| s.parse().ok()) {
+            *field = v;
+        }
+    }
     let mut est = RetinaEstimator::new(p).unwrap();
     let (mut v2, mut vworst) = (0.0, 0.0f64);
     // Position prediction error at these horizons after each scan, and the

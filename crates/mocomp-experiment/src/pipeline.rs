@@ -296,7 +296,7 @@ impl CommandLoop {
             None if requested.is_finite() => requested,
             None => TipVelocity::ZERO,
         };
-        self.controller.sent(v);
+        self.controller.sent(t, v);
         v
     }
 
