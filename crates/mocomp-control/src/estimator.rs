@@ -88,6 +88,12 @@ pub struct EstimatorParams {
     pub gate_floor_um: f64,
     /// Re-initialise after this many fully rejected scans.
     pub reacquire_after: u32,
+    /// Scans after a (re-)initialisation before the bank counts as locked
+    /// (compensation engages only then) ...
+    pub lock_scans: u32,
+    /// ... unless the model in use already predicts within this RMS, um
+    /// (after at least 8 scored scans).
+    pub lock_rms_um: f64,
 }
 
 impl Default for EstimatorParams {
@@ -115,6 +121,8 @@ impl Default for EstimatorParams {
             gate_sigmas: 5.0,
             gate_floor_um: 6.0,
             reacquire_after: 4,
+            lock_scans: 25,
+            lock_rms_um: 2.0,
         }
     }
 }
@@ -160,6 +168,8 @@ impl EstimatorParams {
         check("estimator.offset_prior_um", self.offset_prior_um, 1e-3, 1e4)?;
         check("estimator.gate_sigmas", self.gate_sigmas, 1.0, 100.0)?;
         check("estimator.gate_floor_um", self.gate_floor_um, 0.0, 1e4)?;
+        check("estimator.lock_scans", self.lock_scans as f64, 0.0, 1e4)?;
+        check("estimator.lock_rms_um", self.lock_rms_um, 0.0, 1e4)?;
         check(
             "estimator.reacquire_after",
             self.reacquire_after as f64,
@@ -389,8 +399,9 @@ pub struct RetinaEstimator {
     kf: Option<[Kalman<N>; MODELS]>,
     /// Exponentially forgotten squared prediction error per model.
     score: [f64; MODELS],
-    /// Each model's prediction for (time) made at the last scan.
-    pending_preds: Option<(f64, [f64; MODELS])>,
+    /// The time, `score_horizon_s` after the last scan's newest sample,
+    /// at which the next scan scores the models.
+    pending_preds: Option<f64>,
     best: usize,
     t_s: f64,
     rejected_scans: u32,
@@ -401,6 +412,8 @@ pub struct RetinaEstimator {
     /// model was seeded.
     scans: u32,
     pulse_age: u32,
+    /// Scans that scored the bank since the last (re-)initialisation.
+    scored: u32,
 }
 
 impl RetinaEstimator {
@@ -455,6 +468,7 @@ impl RetinaEstimator {
             pulse_active: false,
             scans: 0,
             pulse_age: 0,
+            scored: 0,
         })
     }
 
@@ -476,11 +490,33 @@ impl RetinaEstimator {
         self.pulse_active = false;
         self.scans = 0;
         self.pulse_age = 0;
+        self.scored = 0;
     }
 
     /// Whether the filter has been initialised.
     pub fn is_ready(&self) -> bool {
         self.kf.is_some()
+    }
+
+    /// Whether the bank has scored enough scans since its last
+    /// (re-)initialisation for its choice of model to mean something
+    /// (`lock_scans`; a heartbeat model needs a few beats).
+    /// Locked early if the model in use has predicted the last scans
+    /// within `lock_rms_um` (a smooth stage motion locks in ~1 s).
+    pub fn is_locked(&self) -> bool {
+        if self.kf.is_none() {
+            return false;
+        }
+        if self.scans >= self.p.lock_scans {
+            return true;
+        }
+        let n = self.scored as i32;
+        if n < 8 {
+            return false;
+        }
+        let lambda = self.p.score_forgetting;
+        let norm = (1.0 - lambda) / (1.0 - lambda.powi(n));
+        (self.score[self.best] * norm).sqrt() <= self.p.lock_rms_um
     }
 
     /// Time of the latest sample used.
@@ -544,6 +580,7 @@ impl RetinaEstimator {
         self.pulse_active = false;
         self.scans = 0;
         self.pulse_age = 0;
+        self.scored = 0;
     }
 
     /// Seeds the pulse model from series model `s`: each harmonic `k` of a
@@ -608,32 +645,39 @@ impl RetinaEstimator {
         // Score each model on the prediction it made at the previous scan
         // for `score_horizon_s` ahead (the horizon that matters for control
         // and coasting), against this scan's sample closest to that time.
-        if let (Some(kfs), Some((t_target, preds))) = (self.kf.as_ref(), self.pending_preds.take())
-        {
+        if let (Some(kfs), Some(t_target)) = (self.kf.as_ref(), self.pending_preds.take()) {
             let best = obs
                 .samples()
                 .min_by(|a, b| (a.1 - t_target).abs().total_cmp(&(b.1 - t_target).abs()));
-            let in_use = self.best;
-            let plausible = |b: usize, t: f64, z: f64| {
-                let kf = &kfs[in_use];
-                let bias = if b > 0 { kf.x[CORE + b - 1] } else { 0.0 };
-                let v = self.models[in_use].vel_at(&kf.x);
-                ((preds[in_use] + v * (t - t_target)) - (z - bias)).abs()
-                    <= 4.0 * self.p.gate_floor_um
-            };
-            if let Some((b, t, z, _)) =
-                best.filter(|s| (s.1 - t_target).abs() <= 0.06 && plausible(s.0, s.1, s.2))
-            {
+            if let Some((b, t, z, _)) = best.filter(|s| (s.1 - t_target).abs() <= 0.06) {
+                // Each model's prediction, made from its state at the
+                // previous scan, for this sample's own time and B-scan.
+                let mut err = [f64::INFINITY; MODELS];
                 for (i, kf) in kfs.iter().enumerate() {
                     if i == PULSE && !self.pulse_active {
                         continue;
                     }
-                    // Each model's prediction, made from its state at the
-                    // previous scan, for this sample's own time and B-scan.
                     let x = kf.propagated(&self.models[i], (t - self.t_s).max(0.0));
                     let e = self.models[i].meas(&x, b) - z;
-                    let e2 = if e.is_finite() { (e * e).min(1e6) } else { 1e6 };
-                    self.score[i] = lambda * self.score[i] + e2;
+                    err[i] = if e.is_finite() {
+                        e.abs()
+                    } else {
+                        f64::INFINITY
+                    };
+                }
+                // Score only on a plausible sample (some model expected it:
+                // a wrongly segmented scan must not reshuffle the bank). Not
+                // "the model in use expected it": a bad model in use would
+                // then never be demoted.
+                let closest = err.iter().copied().fold(f64::INFINITY, f64::min);
+                if closest <= 4.0 * self.p.gate_floor_um {
+                    self.scored = self.scored.saturating_add(1);
+                    for (i, e) in err.iter().enumerate() {
+                        if i == PULSE && !self.pulse_active {
+                            continue;
+                        }
+                        self.score[i] = lambda * self.score[i] + (e * e).min(1e6);
+                    }
                 }
             }
         }
@@ -715,13 +759,8 @@ impl RetinaEstimator {
                 self.seed_pulse(best_series);
             }
         }
-        if let Some(kfs) = self.kf.as_ref() {
-            let h = self.p.score_horizon_s;
-            let preds: [f64; MODELS] = std::array::from_fn(|i| {
-                let x = kfs[i].propagated(&self.models[i], h);
-                self.models[i].pos_at(&x)
-            });
-            self.pending_preds = Some((self.t_s + h, preds));
+        if self.kf.is_some() {
+            self.pending_preds = Some(self.t_s + self.p.score_horizon_s);
         }
         // The model with the best recent prediction record predicts.
         self.best = (0..MODELS)
@@ -797,9 +836,13 @@ impl RetinaEstimator {
     }
 
     /// Predicted displacement at `t0_s + (k + 1) dt_s` for each `k` of
-    /// `out`, extrapolated as far as the SD stays within `sd_max_um` and
-    /// held beyond (as [`RetinaEstimator::predict_confident`]). Returns
-    /// false when the filter is not initialised.
+    /// `out`. If the prediction for `t0_s` itself is no longer confident
+    /// (SD beyond `sd_max_um`: coasting too long since the last sample),
+    /// the whole path holds the last confident displacement (as
+    /// [`RetinaEstimator::predict_confident`]); otherwise the path is the
+    /// mean prediction (the planner weights it down further ahead; holding
+    /// it flat there would make the planner brake before every beat).
+    /// Returns false when the filter is not initialised.
     pub fn predict_path(&self, t0_s: f64, dt_s: f64, sd_max_um: f64, out: &mut [f64]) -> bool {
         let Some(kfs) = self.kf.as_ref() else {
             return false;
@@ -814,7 +857,7 @@ impl RetinaEstimator {
             kf.propagated_var_along(m, h, &m.pos_jac(&x))
         };
         // Last offset (from the filter's time) still confident.
-        let conf = if var_after(end) <= limit {
+        let conf = if var_after(start) <= limit {
             end
         } else {
             let mut ok = 0.0;

@@ -72,6 +72,12 @@ pub trait Controller: Send {
     fn retina_prediction_um(&self, _now_s: f64) -> Option<f64> {
         None
     }
+    /// Whether the controller is ready to engage (e.g. its motion model has
+    /// locked on); compensation engages at the first turning point after
+    /// the warm-up at which every condition holds.
+    fn ready(&self) -> bool {
+        true
+    }
     /// The command actually sent to the robot (after the supervisor), so
     /// that dead reckoning uses what the robot was told.
     fn sent(&mut self, _now_s: f64, _v: TipVelocity) {}

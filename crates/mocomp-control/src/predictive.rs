@@ -103,7 +103,7 @@ impl Default for PredictiveParams {
             relative_depth_correction_per_s: 1.0,
             command_period_s: 0.01,
             ff_accel_weight: FFW,
-            coast_sd_max_um: 15.0,
+            coast_sd_max_um: 30.0,
             insertion_feedforward: true,
             planner: true,
             robot_latency_s: 0.02,
@@ -491,6 +491,10 @@ impl Controller for PredictiveController {
         let dt = self.est.time_s() - t_prev;
         self.outer_loop(m, if dt.is_finite() { dt } else { 0.0 });
         self.command(now_s, robot)
+    }
+
+    fn ready(&self) -> bool {
+        self.est.is_locked()
     }
 
     fn observe(&mut self, _now_s: f64, m: &ScanMeasurement, _robot: Option<TipPosition>) {

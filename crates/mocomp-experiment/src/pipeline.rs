@@ -315,7 +315,10 @@ impl CommandLoop {
                 if let (Some(z), Some(z0)) = (m.ilm_median_um, self.engage_prev_ilm) {
                     let d = z - z0;
                     if d != 0.0 {
-                        if t >= self.warmup_s && d * self.engage_last_delta < 0.0 {
+                        if t >= self.warmup_s
+                            && d * self.engage_last_delta < 0.0
+                            && self.controller.ready()
+                        {
                             self.engage_now = true;
                         }
                         self.engage_last_delta = d;
