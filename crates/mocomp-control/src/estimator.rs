@@ -110,7 +110,7 @@ impl Default for EstimatorParams {
             }),
             series_harmonic_psd: 30.0,
             series_offset_psd: 2000.0,
-            pulse_rate_psd: 1.0,
+            pulse_rate_psd: 0.3,
             pulse_phase_psd: 1e-4,
             pulse_shape_psd: 1.0,
             score_forgetting: 0.95,

@@ -2,7 +2,10 @@
 //! (oracle labels, robot still): prediction error against the twin's truth,
 //! and the estimator's cost per scan.
 //! `cargo run --release -p mocomp-experiment --example estimator_probe -- physio-seated`
-use mocomp_control::{EstimatorParams, RetinaEstimator};
+use mocomp_control::{
+    Controller, EstimatorParams, PredictiveController, PredictiveParams, RetinaEstimator,
+};
+use mocomp_core::TipPosition;
 use mocomp_core::{B5Scan, LabelMap, ScanSource};
 use mocomp_perception::{OracleSegmenter, Segmenter, SurfaceAnalyzer, Surfaces};
 use mocomp_twin::{Motion, Twin};
@@ -71,6 +74,15 @@ fn main() {
         }
     }
     let mut est = RetinaEstimator::new(p).unwrap();
+    // The whole predictive controller (its own estimator + the planner),
+    // fed the same scans and ticked every 10 ms with a still robot: its
+    // cost per B5-scan, scan update and ticks together.
+    let mut ctrl = PredictiveController::new(PredictiveParams {
+        estimator: p,
+        ..Default::default()
+    })
+    .unwrap();
+    let (mut ctrl_cost, mut next_tick, mut scans) = (0.0, 0.0, 0.0);
     let (mut v2, mut vworst) = (0.0, 0.0f64);
     // Position prediction error at these horizons after each scan, and the
     // error of holding the current estimate instead (no prediction).
@@ -82,6 +94,17 @@ fn main() {
     let mut models = [0usize; mocomp_control::MODELS];
     while t < 40.0 {
         t += 0.001;
+        if t >= next_tick {
+            next_tick += 0.01;
+            let robot = TipPosition {
+                t_s: t,
+                x_um: 0.0,
+                z_um: 0.0,
+            };
+            let c = Instant::now();
+            std::hint::black_box(ctrl.on_tick(t, Some(robot)));
+            ctrl_cost += c.elapsed().as_secs_f64();
+        }
         twin.advance_to(t);
         if twin.poll_scan(t, &mut scan).unwrap() {
             seg.segment(&scan, &mut labels).unwrap();
@@ -90,6 +113,15 @@ fn main() {
             let c = Instant::now();
             let u = est.update(&m.retina);
             cost += c.elapsed().as_secs_f64();
+            scans += 1.0;
+            let robot = TipPosition {
+                t_s: t,
+                x_um: 0.0,
+                z_um: 0.0,
+            };
+            let c = Instant::now();
+            std::hint::black_box(ctrl.on_scan(t, &m, Some(robot)));
+            ctrl_cost += c.elapsed().as_secs_f64();
             rej += u.rejected;
             let truth = twin.truth().ilm_under_tip_um;
             let zb = *z0.get_or_insert(truth - est.predict(t).unwrap().0);
@@ -141,6 +173,10 @@ fn main() {
         "{name}: estimate-now error RMS {:.2} um, worst {:.2} um; rejected samples {rej}; model use {models:?}; estimator {:.3} ms/scan",
         (s2 / n).sqrt(),
         worst,
-        1e3 * cost / (n + 1.0)
+        1e3 * cost / scans
+    );
+    println!(
+        "predictive controller (estimator + planner, scan update + 10 ms ticks): {:.3} ms per B5-scan",
+        1e3 * ctrl_cost / scans
     );
 }
