@@ -92,15 +92,17 @@ fn main() {
     let (mut z0, mut t) = (None, 0.0);
     let (mut worst, mut s2, mut n, mut rej, mut cost) = (0.0f64, 0.0, 0.0, 0, 0.0);
     let mut models = [0usize; mocomp_control::MODELS];
+    // A still robot at the origin.
+    let still = |t_s: f64| TipPosition {
+        t_s,
+        x_um: 0.0,
+        z_um: 0.0,
+    };
     while t < 40.0 {
         t += 0.001;
         if t >= next_tick {
             next_tick += 0.01;
-            let robot = TipPosition {
-                t_s: t,
-                x_um: 0.0,
-                z_um: 0.0,
-            };
+            let robot = still(t);
             let c = Instant::now();
             std::hint::black_box(ctrl.on_tick(t, Some(robot)));
             ctrl_cost += c.elapsed().as_secs_f64();
@@ -114,11 +116,7 @@ fn main() {
             let u = est.update(&m.retina);
             cost += c.elapsed().as_secs_f64();
             scans += 1.0;
-            let robot = TipPosition {
-                t_s: t,
-                x_um: 0.0,
-                z_um: 0.0,
-            };
+            let robot = still(t);
             let c = Instant::now();
             std::hint::black_box(ctrl.on_scan(t, &m, Some(robot)));
             ctrl_cost += c.elapsed().as_secs_f64();
