@@ -1,21 +1,20 @@
-//! Retinal motion estimator: a Kalman filter on the per-B-scan retinal
-//! displacement samples of the tracker (`mocomp_perception::RetinaTracker`).
+//! Retinal motion estimator: a bank of Kalman filters on the per-B-scan
+//! retinal displacement samples of the tracker
+//! (`mocomp_perception::RetinaTracker`), fused at their real, irregular
+//! acquisition times (docs/control.md, section 2).
 //!
-//! Model. State `[r, v, a, b_1 .. b_7]`: the retina's displacement, velocity
-//! and acceleration driven by white jerk, plus a constant offset per B-scan
-//! (B-scan 0 is the reference). Each B-scan's template was zeroed at its own
-//! instant of the first scan and its slice of the retina sits at its own
-//! depth, so the five series differ by constants the filter learns.
-//!
-//! Why a kinematic model and not oscillators: samples arrive at ~45 Hz (5
-//! per B5-scan, at their real, irregular acquisition times) and the
-//! prediction horizon is ~0.1 s, so the local jerk error `j h^3 / 6` is below
-//! 0.5 um even for an 81 um heartbeat at 1 Hz (j = A w^3 ~ 2e4 um/s^3 at
-//! h = 0.05 s) and ~0.03 um for the stage sinusoid. A kinematic model needs
-//! no frequency to adapt, follows rate variability and non-sinusoidal
-//! waveforms, and has no start-up transient while frequencies lock. Its weak
-//! spot, long extrapolation, is bounded by the supervisor (coast at most a
-//! few scans).
+//! Every model shares a constant offset per B-scan (B-scan 0 is the
+//! reference): each B-scan's template was zeroed at its own instant of the
+//! first scan and its slice of the retina sits at its own depth, so the five
+//! series differ by constants the filter learns. The motion part differs:
+//! white-jerk kinematics (any smooth motion, locally), single oscillators
+//! (a stage sinusoid is predicted exactly however far ahead), harmonic
+//! series on a grid of heartbeat periods (breathing offset + three
+//! harmonics), and one phase-tracking pulse model (an extended Kalman
+//! filter whose phase and rate follow beat-to-beat heart-rate changes).
+//! The model with the best record of predicting `score_horizon_s` ahead
+//! predicts; long extrapolation is bounded by the controller (coast only
+//! while the predicted SD stays small) and the supervisor.
 //!
 //! Outliers: a sample whose innovation exceeds `gate_sigmas` SDs (and
 //! `gate_floor_um`) is rejected, so a wrongly segmented scan does not steer
