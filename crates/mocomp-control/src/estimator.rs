@@ -91,7 +91,7 @@ pub struct EstimatorParams {
     /// (compensation engages only then) ...
     pub lock_scans: u32,
     /// ... unless the model in use already predicts within this RMS, um
-    /// (after at least 8 scored scans).
+    /// (after at least 16 scored scans).
     pub lock_rms_um: f64,
 }
 
@@ -121,7 +121,7 @@ impl Default for EstimatorParams {
             gate_floor_um: 6.0,
             reacquire_after: 4,
             lock_scans: 25,
-            lock_rms_um: 2.0,
+            lock_rms_um: 1.0,
         }
     }
 }
@@ -510,7 +510,7 @@ impl RetinaEstimator {
             return true;
         }
         let n = self.scored as i32;
-        if n < 8 {
+        if n < 16 {
             return false;
         }
         let lambda = self.p.score_forgetting;
