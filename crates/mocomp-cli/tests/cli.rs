@@ -357,6 +357,13 @@ fn bad_controller_and_supervisor_values_exit_2() {
         ("no_go_depth = 0.85", "no_go_depth = -0.1", "no_go_depth"),
         ("stale_s = 0.3", "stale_s = -0.3", "stale_s"),
         ("meas_sd_um = 0.5", "meas_sd_um = nan", "meas_sd_um"),
+        ("plan_trust_s = 0.2", "plan_trust_s = -1.0", "plan_trust_s"),
+        ("robot_tau_s = 0.03", "robot_tau_s = nan", "robot_tau_s"),
+        (
+            "pulse_rate_psd = 0.3",
+            "pulse_rate_psd = -0.3",
+            "pulse_rate_psd",
+        ),
         (
             "dropped_scan_rate = 0.0",
             "dropped_scan_rate = 2.0",
