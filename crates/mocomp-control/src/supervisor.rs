@@ -215,6 +215,9 @@ struct DepthFix {
     /// ILM -> RPE thickness under the tip, um.
     thickness_um: f64,
     robot_z_um: f64,
+    /// Median ILM depth of that scan, um: later good scans tell how far
+    /// the retina has moved since, even while the tip is out of view.
+    ilm_median_um: Option<f64>,
 }
 
 /// The supervisor (see the module docs).
@@ -321,6 +324,7 @@ impl Supervisor {
                     depth_um: tip.z_um - i,
                     thickness_um: r - i,
                     robot_z_um: z,
+                    ilm_median_um: m.ilm_median_um,
                 });
             }
         }
@@ -390,7 +394,19 @@ impl Supervisor {
                     (1.5 * o).max(self.p.min_retina_speed_um_per_s)
                 })
                 .min(self.p.retina_speed_bound_um_per_s);
-            let depth_measured = f.depth_um + (z - f.robot_z_um);
+            // The retina's motion since the fix is measured by every good
+            // scan since (the median ILM; depth grows downward, so a retina
+            // moving down leaves the tip shallower); only the time since the
+            // last good scan needs the worst case. (Until session 5 the
+            // worst case ran from the last scan that showed the tip: a tip
+            // out of view for seconds then froze the robot.)
+            let (shift, since) = match (f.ilm_median_um, self.last_good) {
+                (Some(i0), Some((t_ilm, i1))) if t_ilm >= f.t_s => {
+                    (i1 - i0, (now_s - t_ilm).max(0.0))
+                }
+                _ => (0.0, since),
+            };
+            let depth_measured = f.depth_um + (z - f.robot_z_um) - shift;
             let depth_worst = depth_measured + bound * since;
             let limit = self.p.no_go_depth * f.thickness_um;
             let h = self.p.horizon_s;
@@ -398,19 +414,20 @@ impl Supervisor {
             // fix; over the horizon the tip may then move at most this fast.
             let vmax_down_um = (limit - depth_worst) / h;
             let vz_um = v.vz_mm_per_s * UM_PER_MM;
-            if vz_um > vmax_down_um && depth_worst > -50.0 {
+            // Drive back up when the tip is, or within one scan period of
+            // worst-case retinal motion may be, beyond the limit; when only
+            // the worst case over older data says so (a blackout), just stop
+            // going deeper rather than pull out blindly. Upward commands
+            // below the cap always pass.
+            let recent = depth_measured + bound * since.min(self.p.drive_up_window_s);
+            let floor = if recent > limit {
+                -self.p.retract_mm_per_s * UM_PER_MM
+            } else {
+                0.0
+            };
+            let cap = vmax_down_um.max(floor);
+            if vz_um > cap && depth_worst > -50.0 {
                 fired |= Reason::NoGoDepth.bit();
-                // Drive back up when the tip is, or within one scan period
-                // of worst-case retinal motion may be, beyond the limit; when
-                // only the worst case over older data says so (a blackout),
-                // just stop going deeper rather than pull out blindly.
-                let recent = depth_measured + bound * since.min(self.p.drive_up_window_s);
-                let floor = if recent > limit {
-                    -self.p.retract_mm_per_s * UM_PER_MM
-                } else {
-                    0.0
-                };
-                let cap = vmax_down_um.max(floor);
                 v.vz_mm_per_s = cap / UM_PER_MM;
                 v.vx_mm_per_s = 0.0;
             }
@@ -635,6 +652,40 @@ mod tests {
         );
         assert!(deepest / 400.0 > 0.5, "it did move down first");
         assert!(s.counts().any(|(r, n)| r == Reason::NoGoDepth && n > 0));
+    }
+
+    /// The tip leaves the image (no tip in the scans) 300 um above the
+    /// retina while the retina keeps moving and good scans keep coming: the
+    /// retina's measured motion keeps the depth estimate current, so the
+    /// robot may keep following it (it froze when the worst case ran from
+    /// the last scan that showed the tip).
+    #[test]
+    fn a_tip_out_of_view_above_a_moving_retina_is_not_frozen() {
+        let mut s = Supervisor::new(SupervisorParams::default(), 0.0).unwrap();
+        s.on_scan(0.0, &scan(0.0, 3000, Some(-300.0)), robot(0.0, 0.0));
+        let mut t = 0.0;
+        let mut blocked = 0;
+        for k in 1..=100 {
+            t = 0.1 * k as f64;
+            // The retina moves +-40 um; the tip is never seen again.
+            let mut m = scan(t, 3000, None);
+            let ilm = 1000.0 + 40.0 * (std::f64::consts::TAU * t).sin();
+            m.ilm_median_um = Some(ilm);
+            s.on_scan(t, &m, robot(t, 0.0));
+            let (v, _) = s.filter(t + 0.01, DOWN, robot(t + 0.01, 0.0));
+            if v.vz_mm_per_s < DOWN.vz_mm_per_s {
+                blocked += 1;
+            }
+        }
+        assert_eq!(blocked, 0, "{blocked} of 100 downward commands blocked");
+        // Upward commands always pass the no-go rule (0.1 s later, so the
+        // acceleration limit does not bind either).
+        let up = TipVelocity {
+            vx_mm_per_s: 0.0,
+            vz_mm_per_s: -0.05,
+        };
+        let (v, f) = s.filter(t + 0.11, up, robot(t + 0.11, 0.0));
+        assert_eq!((v, f), (up, 0));
     }
 
     #[test]
