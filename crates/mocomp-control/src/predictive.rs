@@ -245,6 +245,15 @@ impl PredictiveController {
         })
     }
 
+    /// Whether the planner commands: above the retina only. Inside it the
+    /// needle drags the tissue, so the measured retina responds to the
+    /// robot's own motion; the planner's fast corrections then feed back
+    /// through the tissue (200 injections: 2 into the vitreous, one of them
+    /// a full-speed oscillation), the proportional law does not.
+    fn planning(&self) -> bool {
+        self.p.planner && !matches!(self.outer_ref, Some(OuterRef::RelativeDepth(_)))
+    }
+
     /// The command the robot acts on at `t_s` (sent one latency earlier).
     fn command_at(&self, t_s: f64) -> f64 {
         let s = t_s - self.p.robot_latency_s;
@@ -294,7 +303,7 @@ impl PredictiveController {
     /// The robot's tip depth now: the encoder, or dead reckoning from the
     /// last reading with the last command for a short while.
     fn robot_z(&mut self, now_s: f64, robot: Option<TipPosition>) -> Option<f64> {
-        let v = if self.p.planner {
+        let v = if self.planning() {
             self.model_v_um_per_s
         } else {
             self.last_cmd_um_per_s
@@ -368,7 +377,7 @@ impl PredictiveController {
             0.0
         };
         let z_pred = z_robot + self.last_cmd_um_per_s * h;
-        let e = if self.p.planner {
+        let e = if self.planning() {
             (r_now - k) - z_robot
         } else {
             (r_h - k) - z_pred
@@ -377,7 +386,7 @@ impl PredictiveController {
             let lim = self.p.integral_max_um_per_s / self.p.ki_per_s2;
             self.integral_um = (self.integral_um + e * dt).clamp(-lim, lim);
         }
-        if self.p.planner {
+        if self.planning() {
             // Plan on the command period's grid only: a scan arriving
             // between two commands keeps the last one (a fresh plan for a
             // full step would break the acceleration limit).
