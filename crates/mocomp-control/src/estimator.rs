@@ -400,7 +400,7 @@ pub struct RetinaEstimator {
     score: [f64; MODELS],
     /// The time, `score_horizon_s` after the last scan's newest sample,
     /// at which the next scan scores the models.
-    pending_preds: Option<f64>,
+    score_at_s: Option<f64>,
     best: usize,
     t_s: f64,
     rejected_scans: u32,
@@ -460,7 +460,7 @@ impl RetinaEstimator {
             }),
             kf: None,
             score: Self::fresh_scores(),
-            pending_preds: None,
+            score_at_s: None,
             best: 0,
             t_s: f64::NAN,
             rejected_scans: 0,
@@ -481,7 +481,7 @@ impl RetinaEstimator {
     /// Forgets everything.
     pub fn reset(&mut self) {
         self.kf = None;
-        self.pending_preds = None;
+        self.score_at_s = None;
         self.score = Self::fresh_scores();
         self.best = 0;
         self.t_s = f64::NAN;
@@ -574,7 +574,7 @@ impl RetinaEstimator {
         });
         self.kf = Some(kfs);
         self.score = Self::fresh_scores();
-        self.pending_preds = None;
+        self.score_at_s = None;
         self.t_s = t;
         self.pulse_active = false;
         self.scans = 0;
@@ -644,7 +644,7 @@ impl RetinaEstimator {
         // Score each model on the prediction it made at the previous scan
         // for `score_horizon_s` ahead (the horizon that matters for control
         // and coasting), against this scan's sample closest to that time.
-        if let (Some(kfs), Some(t_target)) = (self.kf.as_ref(), self.pending_preds.take()) {
+        if let (Some(kfs), Some(t_target)) = (self.kf.as_ref(), self.score_at_s.take()) {
             let best = obs
                 .samples()
                 .min_by(|a, b| (a.1 - t_target).abs().total_cmp(&(b.1 - t_target).abs()));
@@ -759,7 +759,7 @@ impl RetinaEstimator {
             }
         }
         if self.kf.is_some() {
-            self.pending_preds = Some(self.t_s + self.p.score_horizon_s);
+            self.score_at_s = Some(self.t_s + self.p.score_horizon_s);
         }
         // The model with the best recent prediction record predicts.
         self.best = (0..MODELS)
@@ -814,24 +814,44 @@ impl RetinaEstimator {
         let kf = self.kf.as_ref()?[self.best];
         let m = &self.models[self.best];
         let dt = (t_s - self.t_s).max(0.0);
+        match Self::confident_until(&kf, m, sd_max_um, dt, dt) {
+            None => {
+                let x = kf.propagated(m, dt);
+                Some((m.pos_at(&x), m.vel_at(&x), true))
+            }
+            Some(ok) => {
+                let x = kf.propagated(m, ok);
+                Some((m.pos_at(&x), 0.0, false))
+            }
+        }
+    }
+
+    /// `None` if the displacement's SD after `at` (from the filter's time)
+    /// is within `sd_max_um`; otherwise the last 10 ms step before `until`
+    /// up to which it stays within (0 if none).
+    fn confident_until(
+        kf: &Kalman<N>,
+        m: &Model,
+        sd_max_um: f64,
+        at: f64,
+        until: f64,
+    ) -> Option<f64> {
         let limit = sd_max_um * sd_max_um;
         // Variance of the (linearised) displacement readout after `h`.
         let var_after = |h: f64| {
             let x = kf.propagated(m, h);
             kf.propagated_var_along(m, h, &m.pos_jac(&x))
         };
-        if var_after(dt) <= limit {
-            let x = kf.propagated(m, dt);
-            return Some((m.pos_at(&x), m.vel_at(&x), true));
+        if var_after(at) <= limit {
+            return None;
         }
         let mut ok = 0.0;
         let mut step = 0.01;
-        while step < dt && var_after(step) <= limit {
+        while step < until && var_after(step) <= limit {
             ok = step;
             step += 0.01;
         }
-        let x = kf.propagated(m, ok);
-        Some((m.pos_at(&x), 0.0, false))
+        Some(ok)
     }
 
     /// Predicted displacement at `t0_s + (k + 1) dt_s` for each `k` of
@@ -850,23 +870,8 @@ impl RetinaEstimator {
         let m = &self.models[self.best];
         let start = (t0_s - self.t_s).max(0.0);
         let end = start + dt_s * out.len() as f64;
-        let limit = sd_max_um * sd_max_um;
-        let var_after = |h: f64| {
-            let x = kf.propagated(m, h);
-            kf.propagated_var_along(m, h, &m.pos_jac(&x))
-        };
         // Last offset (from the filter's time) still confident.
-        let conf = if var_after(start) <= limit {
-            end
-        } else {
-            let mut ok = 0.0;
-            let mut step = 0.01;
-            while step < end && var_after(step) <= limit {
-                ok = step;
-                step += 0.01;
-            }
-            ok
-        };
+        let conf = Self::confident_until(&kf, m, sd_max_um, start, end).unwrap_or(end);
         let f = m.transition(dt_s);
         let mut x = kf.propagated(m, start.min(conf));
         let held = m.pos_at(&kf.propagated(m, conf));
