@@ -98,8 +98,13 @@ pub struct EstimatorParams {
 impl Default for EstimatorParams {
     fn default() -> Self {
         Self {
+            // Oscillators at PSD 1e2: a driven stage's sinusoid hardly
+            // wanders, and a stiffer model holds its phase and amplitude
+            // through a 0.4 s processing gap (1e4 until session 6: 1.9 um
+            // error after such a gap on the 25 um sinusoid, 0.7 um now). The
+            // 1e6 ones cover oscillations that do wander.
             jerk_psd: [
-                1.0e4, 1.0e6, 1.0e8, 1e4, 1e4, 1e4, 1e4, 1e4, 1e4, 1e6, 1e6, 1e6,
+                1.0e4, 1.0e6, 1.0e8, 1e2, 1e2, 1e2, 1e2, 1e2, 1e2, 1e6, 1e6, 1e6,
             ],
             period_s: [0.0, 0.0, 0.0, 5.0, 3.0, 2.0, 1.4, 1.0, 0.7, 5.0, 2.0, 1.0],
             // Geometric grid over 0.6-1.5 s (100-40 beats per minute), 3 %
@@ -413,6 +418,14 @@ pub struct RetinaEstimator {
     pulse_age: u32,
     /// Scans that scored the bank since the last (re-)initialisation.
     scored: u32,
+    /// Scans folded in since construction (never reset).
+    updates: u64,
+    /// The last scan's samples `(t_s, error)` against the prediction of the
+    /// model in use from its state before that scan (at `surprise_from_s`);
+    /// `n` of them, all accepted (else `n = 0`). See
+    /// [`RetinaEstimator::surprise_at`].
+    surprise: ([(f64, f64); MAX_BSCANS], usize),
+    surprise_from_s: f64,
 }
 
 impl RetinaEstimator {
@@ -468,6 +481,9 @@ impl RetinaEstimator {
             scans: 0,
             pulse_age: 0,
             scored: 0,
+            updates: 0,
+            surprise: ([(f64::NAN, 0.0); MAX_BSCANS], 0),
+            surprise_from_s: f64::NAN,
         })
     }
 
@@ -490,6 +506,7 @@ impl RetinaEstimator {
         self.scans = 0;
         self.pulse_age = 0;
         self.scored = 0;
+        self.surprise.1 = 0;
     }
 
     /// Whether the filter has been initialised.
@@ -500,8 +517,11 @@ impl RetinaEstimator {
     /// Whether the bank has scored enough scans since its last
     /// (re-)initialisation for its choice of model to mean something
     /// (`lock_scans`; a heartbeat model needs a few beats).
-    /// Locked early if the model in use has predicted the last scans
-    /// within `lock_rms_um` (a smooth stage motion locks in ~1 s).
+    /// Locked early if a periodic model (oscillator, series, pulse) is in
+    /// use and has predicted the last scans within `lock_rms_um` (a stage
+    /// sinusoid locks in ~1-2 s). A kinematic model does not lock early: it
+    /// predicts the next 0.15 s of a smooth motion well but has no memory
+    /// to coast through an acquisition gap with.
     pub fn is_locked(&self) -> bool {
         if self.kf.is_none() {
             return false;
@@ -510,7 +530,8 @@ impl RetinaEstimator {
             return true;
         }
         let n = self.scored as i32;
-        if n < 16 {
+        let periodic = self.best >= KINEMATIC_MODELS || self.p.period_s[self.best] > 0.0;
+        if n < 16 || !periodic {
             return false;
         }
         let lambda = self.p.score_forgetting;
@@ -637,6 +658,20 @@ impl RetinaEstimator {
     /// Folds in one scan's samples (in acquisition order).
     pub fn update(&mut self, obs: &RetinaObservation) -> ScanUpdate {
         let mut u = ScanUpdate::default();
+        self.updates += 1;
+        self.surprise.1 = 0;
+        self.surprise_from_s = self.t_s;
+        if let Some(kf) = self.kf.as_ref().map(|k| k[self.best]) {
+            let m = &self.models[self.best];
+            for (b, t, z, _) in obs.samples() {
+                let x = kf.propagated(m, (t - self.t_s).max(0.0));
+                let e = z - m.meas(&x, b);
+                if e.is_finite() && self.surprise.1 < MAX_BSCANS {
+                    self.surprise.0[self.surprise.1] = (t, e);
+                    self.surprise.1 += 1;
+                }
+            }
+        }
         let r = self.p.meas_sd_um.powi(2);
         let lambda = self.p.score_forgetting;
         let gate = self.p.gate_sigmas;
@@ -737,6 +772,9 @@ impl RetinaEstimator {
             } else {
                 u.rejected += 1;
             }
+        }
+        if u.rejected > 0 || u.initialised {
+            self.surprise.1 = 0;
         }
         if self.kf.is_some() {
             self.scans = self.scans.saturating_add(1);
@@ -889,6 +927,39 @@ impl RetinaEstimator {
             *o = m.pos_at(&x);
         }
         true
+    }
+
+    /// Scans folded in so far (a change means a new scan).
+    pub fn updates(&self) -> u64 {
+        self.updates
+    }
+
+    /// How wrong the prediction for `t_s` was, as the last scan shows: the
+    /// mean error of the model in use's prediction (from its state before
+    /// that scan, the same state a prediction for `t_s` made between the
+    /// two scans came from) against that scan's samples within
+    /// `half_window_s` of `t_s`. `None` without such samples (a gap) or if
+    /// the scan had a rejected sample or re-initialised the bank. The
+    /// controller refines its anchor with it: a prediction between scans
+    /// errs by ~1 um on a stage sinusoid and by several um on a jittered
+    /// heartbeat, and the anchor would keep that error for the whole run.
+    pub fn surprise_at(&self, t_s: f64, half_window_s: f64) -> Option<f64> {
+        // The error grows from ~0 at the state's time: fit e = c (t - t0)
+        // to the samples in the window and evaluate it at `t_s`.
+        let t0 = self.surprise_from_s;
+        if !(t0 <= t_s) {
+            return None;
+        }
+        let (mut se, mut ss, mut n) = (0.0, 0.0, 0);
+        for &(t, e) in self.surprise.0[..self.surprise.1]
+            .iter()
+            .filter(|(t, _)| (t - t_s).abs() <= half_window_s)
+        {
+            se += e * (t - t0);
+            ss += (t - t0) * (t - t0);
+            n += 1;
+        }
+        (n > 0 && ss > 0.0).then(|| se / ss * (t_s - t0))
     }
 
     /// Standard deviation of the displacement estimate now (um).
@@ -1058,6 +1129,82 @@ mod tests {
         let after = est.predict(t + 0.05).unwrap().0;
         assert!((after - before).abs() < 1.0, "{before} -> {after}");
         assert!((after - f(t + 0.05)).abs() < 2.0);
+    }
+
+    /// A prediction made between two scans, corrected by the next scan's
+    /// surprise, is closer to the truth than the prediction alone; no
+    /// correction across a gap. A sinusoid off the oscillators' period grid
+    /// and a heartbeat whose period jitters from beat to beat: both leave
+    /// the prediction between scans some um off.
+    #[test]
+    fn the_next_scan_corrects_a_prediction_made_between_scans() {
+        let mut rng = Rng::new(21);
+        let mut edges = vec![0.0];
+        while *edges.last().unwrap() < 40.0 {
+            let p = 0.95 * (1.0 + 0.1 * rng.normal());
+            edges.push(edges.last().unwrap() + p);
+        }
+        let pulse = |t: f64| {
+            let i = edges.partition_point(|&e| e <= t).max(1) - 1;
+            let ph = std::f64::consts::TAU * (t - edges[i]) / (edges[i + 1] - edges[i]);
+            81.0 * (0.8 * ph.sin() + 0.3 * (2.0 * ph - 0.6).sin() + 0.12 * (3.0 * ph - 1.2).sin())
+        };
+        let sine = |t: f64| 100.0 * (std::f64::consts::TAU * t / 3.7).sin();
+        let offsets = [0.0, 1.3, -2.0, 0.4, 3.1];
+        for (name, f) in [("pulse", &pulse as &dyn Fn(f64) -> f64), ("sine", &sine)] {
+            let mut est = RetinaEstimator::new(EstimatorParams::default()).unwrap();
+            let (mut t, mut t_prev) = (0.0, -0.1);
+            let (mut e_pred, mut e_fix, mut n) = (0.0, 0.0, 0.0);
+            for k in 0..300 {
+                // Anchored as the controller is, 25 ms after the last
+                // B-scan's mid-time (its end plus processing).
+                let t_a = t_prev + 0.09 + 0.025;
+                let pred = est.predict(t_a).map(|x| x.0);
+                est.update(&obs(t, f, &offsets, &mut rng));
+                if let (Some(p), true) = (pred, k > 50) {
+                    let e = est.surprise_at(t_a, 0.05).expect("next scan brackets it");
+                    e_pred += (p - f(t_a)).powi(2);
+                    e_fix += (p + e - f(t_a)).powi(2);
+                    n += 1.0;
+                }
+                t_prev = t;
+                t += 0.1 + 0.03 * rng.range(0.0, 1.0);
+            }
+            let (rp, rf) = ((e_pred / n).sqrt(), (e_fix / n).sqrt());
+            assert!(
+                rf < 0.6 * rp,
+                "{name}: corrected {rf:.2} um RMS, predicted {rp:.2}"
+            );
+            // An acquisition gap: no sample of the next scan near the instant.
+            est.update(&obs(t + 0.3, f, &offsets, &mut rng));
+            assert!(est.surprise_at(t + 0.2, 0.05).is_none(), "{name}");
+        }
+    }
+
+    /// Until `lock_scans` scans, only a periodic model locks the bank
+    /// early: a kinematic model predicts 0.15 s well but cannot coast.
+    #[test]
+    fn only_a_periodic_model_locks_early() {
+        let f = |t: f64| 50.0 * (std::f64::consts::TAU * t / 5.0).sin();
+        let mut est = RetinaEstimator::new(EstimatorParams::default()).unwrap();
+        let mut rng = Rng::new(4);
+        let mut t = 0.0;
+        let mut locked_at = None;
+        for k in 0..40 {
+            est.update(&obs(t, &f, &[0.0; 5], &mut rng));
+            if est.is_locked() && k < 24 {
+                let best = est.model_in_use();
+                assert!(
+                    best >= KINEMATIC_MODELS || est.p.period_s[best] > 0.0,
+                    "locked early on kinematic model {best}"
+                );
+            }
+            if est.is_locked() && locked_at.is_none() {
+                locked_at = Some(k);
+            }
+            t += 0.11;
+        }
+        assert!(locked_at.is_some_and(|k| k < 24), "{locked_at:?}");
     }
 
     #[test]

@@ -212,7 +212,22 @@ pub struct PredictiveController {
     /// The robot model's actual velocity (um/s) at `model_t_s`.
     model_v_um_per_s: f64,
     model_t_s: f64,
+    /// Encoder readings since the robot was last told to move: (sum of z,
+    /// count, time of the last one). A still robot's position is their
+    /// mean, so the anchor does not inherit one reading's noise.
+    still_um: (f64, f64, f64),
+    /// The anchor awaits refinement: (the instant it refers to, the
+    /// estimator's scan count then).
+    anchor_refine: Option<(f64, u64)>,
+    /// Compensation was (re)started at this time with this encoder reading
+    /// (`anchor`); the anchor refers to that instant, not to the first
+    /// command after it (up to a command period later: ~5 um of heartbeat).
+    anchor_at: Option<(f64, Option<f64>)>,
 }
+
+/// Half-width of the window of the next scan's samples around the
+/// anchoring instant that refine the anchor (s): two B-scans either side.
+const ANCHOR_WINDOW_S: f64 = 0.05;
 
 /// Commands remembered for the robot model (covers its latency).
 const LOG: usize = 16;
@@ -242,6 +257,9 @@ impl PredictiveController {
             sent_log: [(f64::NEG_INFINITY, 0.0); LOG],
             model_v_um_per_s: 0.0,
             model_t_s: f64::NAN,
+            still_um: (0.0, 0.0, f64::NEG_INFINITY),
+            anchor_refine: None,
+            anchor_at: None,
         })
     }
 
@@ -309,12 +327,68 @@ impl PredictiveController {
             self.last_cmd_um_per_s
         };
         if let Some(r) = robot.filter(|r| r.z_um.is_finite() && r.t_s.is_finite()) {
+            self.note_still(r);
             self.last_robot = Some(r);
             return Some(r.z_um + v * (now_s - r.t_s).max(0.0));
         }
         let r = self.last_robot?;
         let age = now_s - r.t_s;
         (age <= self.p.dead_reckon_max_s).then(|| r.z_um + v * age.max(0.0))
+    }
+
+    /// Accumulates encoder readings while the robot is still: every command
+    /// it may still be acting on (one latency plus ten time constants) was
+    /// zero, and the model says it stopped.
+    fn note_still(&mut self, r: TipPosition) {
+        let settle = self.p.robot_latency_s + 10.0 * self.p.robot_tau_s;
+        if r.t_s == self.still_um.2 {
+            return;
+        }
+        let moving = self.model_v_um_per_s.abs() > 1e-6
+            || self
+                .sent_log
+                .iter()
+                .any(|(t, v)| *v != 0.0 && *t >= r.t_s - settle);
+        self.still_um = if moving {
+            (0.0, 0.0, r.t_s)
+        } else {
+            (self.still_um.0 + r.z_um, self.still_um.1 + 1.0, r.t_s)
+        };
+    }
+
+    /// Corrects the anchor's predicted retina by how wrong the next scan
+    /// shows that prediction was (`RetinaEstimator::surprise_at`): the
+    /// anchor would otherwise keep that error for the whole run. Only on
+    /// the first scan after anchoring (it tests the state the prediction
+    /// came from); nothing after a gap.
+    fn refine_anchor(&mut self) {
+        let Some((t_a, updates)) = self.anchor_refine else {
+            return;
+        };
+        if self.est.updates() == updates {
+            return;
+        }
+        self.anchor_refine = None;
+        if self.est.updates() != updates + 1 {
+            return;
+        }
+        if let (Some(k), Some(e)) = (
+            self.anchor_um.as_mut(),
+            self.est.surprise_at(t_a, ANCHOR_WINDOW_S),
+        ) {
+            *k += e;
+        }
+    }
+
+    /// The tip depth for the anchor: the mean encoder reading if the robot
+    /// has been still for a few readings, else the current estimate.
+    fn anchor_z(&self, z_robot: f64) -> f64 {
+        let (sum, n, _) = self.still_um;
+        if n >= 3.0 {
+            sum / n
+        } else {
+            z_robot
+        }
     }
 
     fn stop(&mut self, now_s: f64) -> TipVelocity {
@@ -370,7 +444,16 @@ impl PredictiveController {
         ) else {
             return self.stop(now_s);
         };
-        let k = *self.anchor_um.get_or_insert(r_now - z_robot);
+        if self.anchor_um.is_none() {
+            let (t_a, z_a) = match self.anchor_at.take() {
+                Some((t, z)) if t <= now_s => (t, z.unwrap_or(z_robot)),
+                _ => (now_s, z_robot),
+            };
+            let r_a = self.est.predict_confident(t_a, sd).map_or(r_now, |x| x.0);
+            self.anchor_um = Some(r_a - self.anchor_z(z_a));
+            self.anchor_refine = Some((t_a, self.est.updates()));
+        }
+        let k = self.anchor_um.unwrap_or(r_now - z_robot);
         let dt = if self.last_t_s.is_finite() {
             (now_s - self.last_t_s).clamp(0.0, 0.1)
         } else {
@@ -506,16 +589,25 @@ impl Controller for PredictiveController {
         self.est.is_locked()
     }
 
-    fn observe(&mut self, _now_s: f64, m: &ScanMeasurement, _robot: Option<TipPosition>) {
+    fn observe(&mut self, _now_s: f64, m: &ScanMeasurement, robot: Option<TipPosition>) {
+        if let Some(r) = robot.filter(|r| r.z_um.is_finite() && r.t_s.is_finite()) {
+            self.note_still(r);
+        }
         self.est.update(&m.retina);
+        self.refine_anchor();
     }
 
     fn on_tick(&mut self, now_s: f64, robot: Option<TipPosition>) -> Option<TipVelocity> {
         Some(self.command(now_s, robot))
     }
 
-    fn anchor(&mut self, _now_s: f64, _m: &ScanMeasurement, _robot: Option<TipPosition>) {
+    fn anchor(&mut self, now_s: f64, _m: &ScanMeasurement, robot: Option<TipPosition>) {
         self.anchor_um = None;
+        self.anchor_refine = None;
+        let z = robot
+            .filter(|r| r.z_um.is_finite() && r.t_s.is_finite())
+            .map(|r| r.z_um);
+        self.anchor_at = Some((now_s, z));
         self.outer_ref = None;
         self.integral_um = 0.0;
     }
@@ -554,5 +646,8 @@ impl Controller for PredictiveController {
         self.sent_log = [(f64::NEG_INFINITY, 0.0); LOG];
         self.model_v_um_per_s = 0.0;
         self.model_t_s = f64::NAN;
+        self.still_um = (0.0, 0.0, f64::NEG_INFINITY);
+        self.anchor_refine = None;
+        self.anchor_at = None;
     }
 }

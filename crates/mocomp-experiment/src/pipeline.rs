@@ -112,6 +112,11 @@ pub struct Fired {
     pub reason: &'static str,
 }
 
+/// Longest interval between two scans (acquisition mid-times, s) across
+/// which a change of direction of the median ILM counts as a turning point
+/// for engagement (the B5-scan period is ~0.11 s; p95 0.13 s in the twin).
+const ENGAGE_MAX_GAP_S: f64 = 0.15;
+
 /// The command side of the loop: task phases, controller, insertion,
 /// supervisor. Pure: time and robot readings come in as arguments.
 pub struct CommandLoop {
@@ -124,6 +129,8 @@ pub struct CommandLoop {
     engage: Engage,
     engage_max_s: f64,
     engage_prev_ilm: Option<f64>,
+    /// Acquisition mid-time of the scan behind `engage_prev_ilm`.
+    engage_prev_t_s: f64,
     engage_last_delta: f64,
     engage_now: bool,
     timeout_s: f64,
@@ -214,6 +221,7 @@ impl CommandLoop {
                 0.0
             },
             engage_prev_ilm: None,
+            engage_prev_t_s: f64::NEG_INFINITY,
             engage_last_delta: 0.0,
             engage_now: false,
             timeout_s,
@@ -312,6 +320,12 @@ impl CommandLoop {
         self.requested = match self.phase {
             Phase::Warmup => {
                 self.controller.observe(t, m, robot);
+                // A turning point seen across an acquisition gap is already
+                // long past: the retina moves again, and engaging then
+                // starts every controller with a catch-up transient.
+                if m.t_mid_s - self.engage_prev_t_s > ENGAGE_MAX_GAP_S {
+                    self.engage_last_delta = 0.0;
+                }
                 if let (Some(z), Some(z0)) = (m.ilm_median_um, self.engage_prev_ilm) {
                     let d = z - z0;
                     if d != 0.0 {
@@ -324,7 +338,10 @@ impl CommandLoop {
                         self.engage_last_delta = d;
                     }
                 }
-                self.engage_prev_ilm = m.ilm_median_um.or(self.engage_prev_ilm);
+                if m.ilm_median_um.is_some() {
+                    self.engage_prev_ilm = m.ilm_median_um;
+                    self.engage_prev_t_s = m.t_mid_s;
+                }
                 TipVelocity::ZERO
             }
             Phase::Hold | Phase::Inject => self.controller.on_scan(t, m, robot),
