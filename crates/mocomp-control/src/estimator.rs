@@ -947,7 +947,7 @@ impl RetinaEstimator {
         // The error grows from ~0 at the state's time: fit e = c (t - t0)
         // to the samples in the window and evaluate it at `t_s`.
         let t0 = self.surprise_from_s;
-        if !(t0 <= t_s) {
+        if t0.is_nan() || t0 > t_s {
             return None;
         }
         let (mut se, mut ss, mut n) = (0.0, 0.0, 0);

@@ -565,3 +565,61 @@ impl LoopObserver for NoObserver {
         false
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use mocomp_control::{PaperController, PaperParams};
+    use mocomp_perception::RetinaObservation;
+
+    fn scan(t_mid_s: f64, ilm_um: f64) -> ScanMeasurement {
+        ScanMeasurement {
+            seq: 0,
+            t_mid_s,
+            ilm_median_um: Some(ilm_um),
+            ilm_points: 1000,
+            ilm_coverage: 0.8,
+            rpe_coverage: 0.8,
+            needle_points: 0,
+            tip: None,
+            ilm_under_tip_um: None,
+            rpe_under_tip_um: None,
+            relative_depth: None,
+            retina: RetinaObservation::EMPTY,
+        }
+    }
+
+    fn hold_loop() -> CommandLoop {
+        let cfg = crate::presets::preset("paper-fig4a").unwrap();
+        let c = PaperController::new(PaperParams {
+            speed_um_per_s: 80.0,
+            threshold_um: 1.0,
+        })
+        .unwrap();
+        CommandLoop::new(&cfg, Box::new(c), None).unwrap()
+    }
+
+    /// The median ILM turns (deeper, then shallower) between two regular
+    /// scans: compensation engages. The same turn seen across a 0.3 s
+    /// acquisition gap is long past: it does not, and the next regular
+    /// turn does.
+    #[test]
+    fn engages_at_a_turning_point_but_not_one_seen_across_a_gap() {
+        let mut none = |_: Fired| {};
+        let mut lp = hold_loop();
+        for (t, z) in [(1.2, 800.0), (1.31, 803.3), (1.42, 800.0)] {
+            lp.on_scan(t, &scan(t - 0.06, z), None, &mut none).unwrap();
+        }
+        assert!(lp.engage_due(1.43), "a regular turning point");
+
+        let mut lp = hold_loop();
+        for (t, z) in [(1.2, 800.0), (1.31, 803.3), (1.61, 800.0)] {
+            lp.on_scan(t, &scan(t - 0.06, z), None, &mut none).unwrap();
+        }
+        assert!(!lp.engage_due(1.62), "a turning point across a gap");
+        for (t, z) in [(1.72, 796.7), (1.83, 800.0)] {
+            lp.on_scan(t, &scan(t - 0.06, z), None, &mut none).unwrap();
+        }
+        assert!(lp.engage_due(1.84), "the next regular turning point");
+    }
+}
