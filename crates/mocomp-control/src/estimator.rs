@@ -1046,6 +1046,22 @@ mod tests {
         );
     }
 
+    /// A cardiac-like pulse (three harmonics, `amp_um`) whose period
+    /// (0.95 s) changes from beat to beat by `cv` (SD, relative): phase
+    /// advances linearly within each beat.
+    fn jittered_pulse(rng: &mut Rng, cv: f64, amp_um: f64) -> impl Fn(f64) -> f64 {
+        let mut edges = vec![0.0];
+        while *edges.last().unwrap() < 40.0 {
+            let p = 0.95 * (1.0 + cv * rng.normal());
+            edges.push(edges.last().unwrap() + p);
+        }
+        move |t: f64| {
+            let i = edges.partition_point(|&e| e <= t).max(1) - 1;
+            let ph = std::f64::consts::TAU * (t - edges[i]) / (edges[i + 1] - edges[i]);
+            amp_um * (0.8 * ph.sin() + 0.3 * (2.0 * ph - 0.6).sin() + 0.12 * (3.0 * ph - 1.2).sin())
+        }
+    }
+
     /// A pulse whose period changes from beat to beat (5 % SD, as heart
     /// rate variability) is tracked by the phase-tracking pulse model: it
     /// is the model in use most of the time, and the change over the next
@@ -1054,21 +1070,7 @@ mod tests {
     #[test]
     fn tracks_a_pulse_whose_rate_varies_from_beat_to_beat() {
         let mut rng = Rng::new(11);
-        // Beat boundaries with jittered periods; phase advances linearly
-        // within each beat.
-        let mut edges = vec![0.0];
-        while *edges.last().unwrap() < 40.0 {
-            let p = 0.95 * (1.0 + 0.05 * rng.normal());
-            edges.push(edges.last().unwrap() + p);
-        }
-        let phase = |t: f64| {
-            let i = edges.partition_point(|&e| e <= t).max(1) - 1;
-            std::f64::consts::TAU * (t - edges[i]) / (edges[i + 1] - edges[i])
-        };
-        let wave = |t: f64| {
-            let ph = phase(t);
-            60.0 * (0.8 * ph.sin() + 0.3 * (2.0 * ph - 0.6).sin() + 0.12 * (3.0 * ph - 1.2).sin())
-        };
+        let wave = jittered_pulse(&mut rng, 0.05, 60.0);
         let (e, h, pulse) = pulse_run(&wave, 38.0, &mut rng);
         assert!(h > 25.0, "the test signal moves: {h}");
         assert!(
@@ -1139,16 +1141,7 @@ mod tests {
     #[test]
     fn the_next_scan_corrects_a_prediction_made_between_scans() {
         let mut rng = Rng::new(21);
-        let mut edges = vec![0.0];
-        while *edges.last().unwrap() < 40.0 {
-            let p = 0.95 * (1.0 + 0.1 * rng.normal());
-            edges.push(edges.last().unwrap() + p);
-        }
-        let pulse = |t: f64| {
-            let i = edges.partition_point(|&e| e <= t).max(1) - 1;
-            let ph = std::f64::consts::TAU * (t - edges[i]) / (edges[i + 1] - edges[i]);
-            81.0 * (0.8 * ph.sin() + 0.3 * (2.0 * ph - 0.6).sin() + 0.12 * (3.0 * ph - 1.2).sin())
-        };
+        let pulse = jittered_pulse(&mut rng, 0.1, 81.0);
         let sine = |t: f64| 100.0 * (std::f64::consts::TAU * t / 3.7).sin();
         let offsets = [0.0, 1.3, -2.0, 0.4, 3.1];
         for (name, f) in [("pulse", &pulse as &dyn Fn(f64) -> f64), ("sine", &sine)] {

@@ -92,18 +92,8 @@ mod tests {
     use super::*;
     fn m(d: Option<f64>) -> ScanMeasurement {
         ScanMeasurement {
-            seq: 0,
-            t_mid_s: 0.0,
-            ilm_median_um: None,
-            ilm_points: 0,
-            ilm_coverage: 0.0,
-            rpe_coverage: 0.0,
-            needle_points: 0,
-            tip: None,
-            ilm_under_tip_um: None,
-            rpe_under_tip_um: None,
             relative_depth: d,
-            retina: mocomp_perception::RetinaObservation::EMPTY,
+            ..ScanMeasurement::empty(0, 0.0)
         }
     }
     #[test]

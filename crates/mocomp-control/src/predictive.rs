@@ -668,18 +668,12 @@ mod tests {
             o.columns[b] = 700;
         }
         ScanMeasurement {
-            seq: 0,
-            t_mid_s: t0 + 0.05,
             ilm_median_um: Some(f(t0 + 0.05)),
             ilm_points: 1000,
             ilm_coverage: 0.8,
             rpe_coverage: 0.8,
-            needle_points: 0,
-            tip: None,
-            ilm_under_tip_um: None,
-            rpe_under_tip_um: None,
-            relative_depth: None,
             retina: o,
+            ..ScanMeasurement::empty(0, t0 + 0.05)
         }
     }
 

@@ -570,22 +570,14 @@ impl LoopObserver for NoObserver {
 mod tests {
     use super::*;
     use mocomp_control::{PaperController, PaperParams};
-    use mocomp_perception::RetinaObservation;
 
     fn scan(t_mid_s: f64, ilm_um: f64) -> ScanMeasurement {
         ScanMeasurement {
-            seq: 0,
-            t_mid_s,
             ilm_median_um: Some(ilm_um),
             ilm_points: 1000,
             ilm_coverage: 0.8,
             rpe_coverage: 0.8,
-            needle_points: 0,
-            tip: None,
-            ilm_under_tip_um: None,
-            rpe_under_tip_um: None,
-            relative_depth: None,
-            retina: RetinaObservation::EMPTY,
+            ..ScanMeasurement::empty(0, t_mid_s)
         }
     }
 

@@ -98,6 +98,25 @@ pub struct ScanMeasurement {
 }
 
 impl ScanMeasurement {
+    /// A scan acquired around `t_mid_s` in which nothing was found (no
+    /// surface, no tip): the starting point for scripted measurements.
+    pub fn empty(seq: u64, t_mid_s: f64) -> Self {
+        Self {
+            seq,
+            t_mid_s,
+            ilm_median_um: None,
+            ilm_points: 0,
+            ilm_coverage: 0.0,
+            rpe_coverage: 0.0,
+            needle_points: 0,
+            tip: None,
+            ilm_under_tip_um: None,
+            rpe_under_tip_um: None,
+            relative_depth: None,
+            retina: RetinaObservation::EMPTY,
+        }
+    }
+
     /// Tip-to-ILM distance (positive: tip above the ILM), if measurable.
     pub fn tip_distance_um(&self) -> Option<f64> {
         Some(self.ilm_under_tip_um? - self.tip?.z_um)
