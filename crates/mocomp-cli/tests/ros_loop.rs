@@ -75,7 +75,12 @@ random_phase = true
 kind = "hold_distance"
 start_height_um = [100.0, 400.0]
 warmup_s = 1.5
-engage = "immediately"
+# At a turning point, as every preset: the twin-node can only take its
+# reference when the first non-zero command arrives, a transport latency
+# after the node anchored; mid-stroke that lag alone offsets the distance
+# by ~v x latency (126 um/s x 60 ms under load: ~8 um), at a turning point
+# by nothing.
+engage = "at_turning_point"
 [controller]
 kind = "predictive"
 [segmenter]
@@ -194,9 +199,24 @@ fn twin_node_and_node_close_the_loop_over_a_real_master() {
     assert!(driven > 10.0, "driven for {driven} s only: {tw}");
     assert!(nd["scans"].as_u64().unwrap() > 100, "{nd}");
     assert_eq!(nd["problems"], serde_json::json!({}), "{nd}");
-    // The same experiment in process.
+    // The same experiment in process, with the pipeline latency the node
+    // measured (the twin's own default, 15 ms, is half of it; the in-process
+    // loop would otherwise be judged with less latency than it had).
+    let p50_s = nd["latency_ms_p50"].as_f64().unwrap() / 1000.0;
+    let cfg_in = d.join("inproc.toml");
+    std::fs::write(
+        &cfg_in,
+        format!("{CONFIG}\n[twin.timing]\nprocessing_s = {p50_s}\n"),
+    )
+    .unwrap();
     let out = d.join("inproc");
-    let o = common::mocomp(&["run", cfg_s, "--quiet", "--out", out.to_str().unwrap()]);
+    let o = common::mocomp(&[
+        "run",
+        cfg_in.to_str().unwrap(),
+        "--quiet",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
     assert!(o.status.success());
     let m = json(&out.join("metrics.json"));
     let (max_in, rms_in) = (
