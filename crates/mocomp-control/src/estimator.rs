@@ -420,12 +420,11 @@ pub struct RetinaEstimator {
     scored: u32,
     /// Scans folded in since construction (never reset).
     updates: u64,
-    /// The last scan's samples `(t_s, error)` against the prediction of the
-    /// model in use from its state before that scan (at `surprise_from_s`);
-    /// `n` of them, all accepted (else `n = 0`). See
-    /// [`RetinaEstimator::surprise_at`].
-    surprise: ([(f64, f64); MAX_BSCANS], usize),
-    surprise_from_s: f64,
+    /// For [`RetinaEstimator::surprise_at`]: the model in use and its state
+    /// (at the time the filter had) before the last scan, and that scan,
+    /// if all its samples were accepted. Kept, not evaluated: it is asked
+    /// for once per anchoring, not per scan.
+    before_last: Option<(usize, Kalman<N>, f64, RetinaObservation)>,
 }
 
 impl RetinaEstimator {
@@ -482,8 +481,7 @@ impl RetinaEstimator {
             pulse_age: 0,
             scored: 0,
             updates: 0,
-            surprise: ([(f64::NAN, 0.0); MAX_BSCANS], 0),
-            surprise_from_s: f64::NAN,
+            before_last: None,
         })
     }
 
@@ -506,7 +504,7 @@ impl RetinaEstimator {
         self.scans = 0;
         self.pulse_age = 0;
         self.scored = 0;
-        self.surprise.1 = 0;
+        self.before_last = None;
     }
 
     /// Whether the filter has been initialised.
@@ -659,19 +657,10 @@ impl RetinaEstimator {
     pub fn update(&mut self, obs: &RetinaObservation) -> ScanUpdate {
         let mut u = ScanUpdate::default();
         self.updates += 1;
-        self.surprise.1 = 0;
-        self.surprise_from_s = self.t_s;
-        if let Some(kf) = self.kf.as_ref().map(|k| k[self.best]) {
-            let m = &self.models[self.best];
-            for (b, t, z, _) in obs.samples() {
-                let x = kf.propagated(m, (t - self.t_s).max(0.0));
-                let e = z - m.meas(&x, b);
-                if e.is_finite() && self.surprise.1 < MAX_BSCANS {
-                    self.surprise.0[self.surprise.1] = (t, e);
-                    self.surprise.1 += 1;
-                }
-            }
-        }
+        self.before_last = self
+            .kf
+            .as_ref()
+            .map(|k| (self.best, k[self.best], self.t_s, *obs));
         let r = self.p.meas_sd_um.powi(2);
         let lambda = self.p.score_forgetting;
         let gate = self.p.gate_sigmas;
@@ -774,7 +763,7 @@ impl RetinaEstimator {
             }
         }
         if u.rejected > 0 || u.initialised {
-            self.surprise.1 = 0;
+            self.before_last = None;
         }
         if self.kf.is_some() {
             self.scans = self.scans.saturating_add(1);
@@ -944,17 +933,20 @@ impl RetinaEstimator {
     /// errs by ~1 um on a stage sinusoid and by several um on a jittered
     /// heartbeat, and the anchor would keep that error for the whole run.
     pub fn surprise_at(&self, t_s: f64, half_window_s: f64) -> Option<f64> {
-        // The error grows from ~0 at the state's time: fit e = c (t - t0)
-        // to the samples in the window and evaluate it at `t_s`.
-        let t0 = self.surprise_from_s;
-        if t0.is_nan() || t0 > t_s {
+        let (best, kf, t0, obs) = self.before_last.as_ref()?;
+        if t0.is_nan() || *t0 > t_s {
             return None;
         }
+        // The error grows from ~0 at the state's time: fit e = c (t - t0)
+        // to the samples in the window and evaluate it at `t_s`.
+        let m = &self.models[*best];
         let (mut se, mut ss, mut n) = (0.0, 0.0, 0);
-        for &(t, e) in self.surprise.0[..self.surprise.1]
-            .iter()
-            .filter(|(t, _)| (t - t_s).abs() <= half_window_s)
-        {
+        for (b, t, z, _) in obs.samples() {
+            let x = kf.propagated(m, (t - t0).max(0.0));
+            let e = z - m.meas(&x, b);
+            if !e.is_finite() || (t - t_s).abs() > half_window_s {
+                continue;
+            }
             se += e * (t - t0);
             ss += (t - t0) * (t - t0);
             n += 1;
