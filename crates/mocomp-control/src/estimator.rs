@@ -420,11 +420,11 @@ pub struct RetinaEstimator {
     scored: u32,
     /// Scans folded in since construction (never reset).
     updates: u64,
-    /// For [`RetinaEstimator::surprise_at`]: the model in use and its state
-    /// (at the time the filter had) before the last scan, and that scan,
-    /// if all its samples were accepted. Kept, not evaluated: it is asked
-    /// for once per anchoring, not per scan.
-    before_last: Option<(usize, Kalman<N>, f64, RetinaObservation)>,
+    /// For [`RetinaEstimator::surprise_at`]: the model in use and its mean
+    /// state (at the time the filter had) before the last scan, and that
+    /// scan, if all its samples were accepted. Kept, not evaluated: it is
+    /// asked for once per anchoring, not per scan.
+    before_last: Option<(usize, [f64; N], f64, RetinaObservation)>,
 }
 
 impl RetinaEstimator {
@@ -660,7 +660,7 @@ impl RetinaEstimator {
         self.before_last = self
             .kf
             .as_ref()
-            .map(|k| (self.best, k[self.best], self.t_s, *obs));
+            .map(|k| (self.best, k[self.best].x, self.t_s, *obs));
         let r = self.p.meas_sd_um.powi(2);
         let lambda = self.p.score_forgetting;
         let gate = self.p.gate_sigmas;
@@ -933,8 +933,8 @@ impl RetinaEstimator {
     /// errs by ~1 um on a stage sinusoid and by several um on a jittered
     /// heartbeat, and the anchor would keep that error for the whole run.
     pub fn surprise_at(&self, t_s: f64, half_window_s: f64) -> Option<f64> {
-        let (best, kf, t0, obs) = self.before_last.as_ref()?;
-        if t0.is_nan() || *t0 > t_s {
+        let (best, x0, t0, obs) = self.before_last.as_ref()?;
+        if *t0 > t_s {
             return None;
         }
         // The error grows from ~0 at the state's time: fit e = c (t - t0)
@@ -942,7 +942,7 @@ impl RetinaEstimator {
         let m = &self.models[*best];
         let (mut se, mut ss, mut n) = (0.0, 0.0, 0);
         for (b, t, z, _) in obs.samples() {
-            let x = kf.propagated(m, (t - t0).max(0.0));
+            let x = crate::kalman::propagate(m, x0, (t - t0).max(0.0));
             let e = z - m.meas(&x, b);
             if !e.is_finite() || (t - t_s).abs() > half_window_s {
                 continue;

@@ -44,6 +44,16 @@ fn mat_mul<const N: usize>(a: &[[f64; N]; N], b: &[[f64; N]; N]) -> [[f64; N]; N
     c
 }
 
+/// A state `x` propagated by `dt_s` under `m` (no noise).
+pub fn propagate<M: ProcessModel<N>, const N: usize>(m: &M, x: &[f64; N], dt_s: f64) -> [f64; N] {
+    let f = m.transition(dt_s);
+    let mut y = [0.0; N];
+    for (yi, row) in y.iter_mut().zip(&f) {
+        *yi = row.iter().zip(x).map(|(a, b)| a * b).sum();
+    }
+    y
+}
+
 impl<const N: usize> Kalman<N> {
     /// A filter with mean `x` and diagonal covariance `var`.
     pub fn new(x: [f64; N], var: [f64; N]) -> Self {
@@ -56,12 +66,7 @@ impl<const N: usize> Kalman<N> {
 
     /// The mean propagated by `dt_s` (the filter is not changed).
     pub fn propagated<M: ProcessModel<N>>(&self, m: &M, dt_s: f64) -> [f64; N] {
-        let f = m.transition(dt_s);
-        let mut y = [0.0; N];
-        for (yi, row) in y.iter_mut().zip(&f) {
-            *yi = row.iter().zip(&self.x).map(|(a, b)| a * b).sum();
-        }
-        y
+        propagate(m, &self.x, dt_s)
     }
 
     /// Variance of `c . x` after propagating by `dt_s` (the filter is not
