@@ -333,6 +333,9 @@ struct StatePubs {
     distance: Publisher<Float64>,
     depth: Publisher<Float64>,
     supervisor: Publisher<RosString>,
+    /// The engagement instant (ROS time, s): the reference of the hold
+    /// distance, so an observer measures errors from the same instant.
+    engaged: Publisher<Float64>,
 }
 
 fn fired_names(mask: u8) -> String {
@@ -421,6 +424,7 @@ pub fn node(a: &NodeArgs) -> Result<()> {
         distance: rn.advertise(&p("tip_distance_um"), false).map_err(user)?,
         depth: rn.advertise(&p("relative_depth"), false).map_err(user)?,
         supervisor: rn.advertise(&p("supervisor"), true).map_err(user)?,
+        engaged: rn.advertise(&p("engaged_stamp_s"), true).map_err(user)?,
     };
     let mut recorder = match &a.record {
         Some(path) => Some(
@@ -507,6 +511,7 @@ pub fn node(a: &NodeArgs) -> Result<()> {
             }
             if started && lp.engage_due(t) {
                 lp.engage(t, robot_now);
+                state.engaged.publish(&Float64 { data: t0 + t });
                 if let Some(r) = recorder.as_mut() {
                     r.record_event(&LoopEvent::Engage {
                         trial: 0,
@@ -723,6 +728,27 @@ pub struct TwinNodeArgs {
     /// Write the twin's ground-truth figures as JSON here on exit.
     #[arg(long)]
     stats: Option<PathBuf>,
+    /// Where the node announces its engagement instant (ROS time, s): the
+    /// reference of the ground-truth errors, as in an in-process run. Not
+    /// heard (another node): the arrival of the first non-zero command.
+    #[arg(long, default_value = "/mocomp/engaged_stamp_s")]
+    engaged_topic: String,
+}
+
+/// The distance at `t` from the (time-ordered) recent samples, linearly
+/// interpolated; the nearest end outside them.
+fn distance_at(recent: &std::collections::VecDeque<(f64, f64)>, t: f64) -> f64 {
+    let mut prev: Option<(f64, f64)> = None;
+    for &(ti, di) in recent {
+        if ti >= t {
+            return match prev {
+                Some((tp, dp)) if ti > tp => dp + (di - dp) * (t - tp) / (ti - tp),
+                _ => di,
+            };
+        }
+        prev = Some((ti, di));
+    }
+    prev.map_or(f64::NAN, |p| p.1)
 }
 
 /// `mocomp twin-node`.
@@ -777,6 +803,7 @@ pub fn twin_node(a: &TwinNodeArgs) -> Result<()> {
     } else {
         VelocityIn::Authors(rn.subscribe(&a.ros.velocity_topic(), 256).map_err(user)?)
     };
+    let engaged_in: Subscriber<Float64> = rn.subscribe(&a.engaged_topic, 4).map_err(user)?;
     let mut recorder = match &a.record {
         Some(path) => Some(
             Recorder::create(
@@ -813,9 +840,15 @@ pub fn twin_node(a: &TwinNodeArgs) -> Result<()> {
     let mut stopped_by_watchdog = false;
     let mut received = 0u64;
     let mut problems = Problems::default();
+    // (twin time, reference distance): the node's announced engagement
+    // instant, else the first non-zero command's arrival.
     let mut engaged_at: Option<(f64, f64)> = None;
-    // (t, distance error) from the first non-zero command on.
-    let mut errors: Vec<(f64, f64)> = Vec::new();
+    let mut announced = false;
+    // (t, true distance) of the last second, to look up the distance at an
+    // announced instant that arrives a transport latency later.
+    let mut recent: std::collections::VecDeque<(f64, f64)> = std::collections::VecDeque::new();
+    // (t, true distance) from the reference instant on.
+    let mut distances: Vec<(f64, f64)> = Vec::new();
     let mut last_nonzero_s = f64::NEG_INFINITY;
     let mut scans = 0u64;
     let mut next_sample_s = 0.0;
@@ -825,6 +858,21 @@ pub fn twin_node(a: &TwinNodeArgs) -> Result<()> {
             return Ok(());
         }
         twin.advance_to(t);
+        recent.push_back((t, twin.truth().distance_um()));
+        while recent.front().is_some_and(|r| t - r.0 > 1.0) {
+            recent.pop_front();
+        }
+        while let Some(m) = engaged_in.try_recv() {
+            match m {
+                Ok(v) if v.data.is_finite() && !announced => {
+                    let te = v.data - t0;
+                    engaged_at = Some((te, distance_at(&recent, te)));
+                    announced = true;
+                }
+                Ok(_) => {}
+                Err(e) => problems.report(&who, "undecodable engagement", &e.to_string()),
+            }
+        }
         while let Some(m) = vel.try_recv() {
             match m {
                 Ok(v) if v.x.is_finite() && v.z.is_finite() => {
@@ -912,8 +960,8 @@ pub fn twin_node(a: &TwinNodeArgs) -> Result<()> {
             next_sample_s = t + 0.01;
             let truth = twin.truth();
             let d0 = engaged_at.map(|e| e.1);
-            if let Some(d0) = d0 {
-                errors.push((t, truth.distance_um() - d0));
+            if d0.is_some() {
+                distances.push((t, truth.distance_um()));
             }
             if let Some(r) = recorder.as_mut() {
                 r.record_truth(&Sample {
@@ -942,6 +990,8 @@ pub fn twin_node(a: &TwinNodeArgs) -> Result<()> {
     // Errors while the robot was being driven: from the first to the last
     // non-zero command (after that the node has stopped the robot, and the
     // retina moving away from a still needle is not a tracking error).
+    let d0 = engaged_at.map_or(f64::NAN, |e| e.1);
+    let errors: Vec<(f64, f64)> = distances.iter().map(|&(t, d)| (t, d - d0)).collect();
     let (mut max_abs, mut sum_sq, mut n_err) = (0.0f64, 0.0f64, 0u64);
     for &(_, e) in errors.iter().filter(|(t, _)| *t <= last_nonzero_s) {
         max_abs = max_abs.max(e.abs());
@@ -963,6 +1013,7 @@ pub fn twin_node(a: &TwinNodeArgs) -> Result<()> {
             "commands_received": received,
             "last_command_mm_per_s": [last_cmd.vx_mm_per_s, last_cmd.vz_mm_per_s],
             "engaged_at_s": engaged_at.map(|e| e.0),
+            "reference": if announced { "announced engagement" } else { "first non-zero command" },
             "driven_s": engaged_at.map(|e| last_nonzero_s - e.0),
             // (twin time s, distance error um) every 50 ms while driven.
             "error_series": errors

@@ -75,11 +75,10 @@ random_phase = true
 kind = "hold_distance"
 start_height_um = [100.0, 400.0]
 warmup_s = 1.5
-# At a turning point, as every preset: the twin-node can only take its
-# reference when the first non-zero command arrives, a transport latency
-# after the node anchored; mid-stroke that lag alone offsets the distance
-# by ~v x latency (126 um/s x 60 ms under load: ~8 um), at a turning point
-# by nothing.
+# At a turning point, as every preset. The twin-node takes its reference
+# at the instant the node announces (/mocomp/engaged_stamp_s), as in
+# process; a reference taken when the first non-zero command arrives would
+# lag by the transport latency (mid-stroke ~v x latency).
 engage = "at_turning_point"
 [controller]
 kind = "predictive"
@@ -195,6 +194,11 @@ fn twin_node_and_node_close_the_loop_over_a_real_master() {
     let last = tw["last_command_mm_per_s"].as_array().unwrap();
     assert_eq!(last[1].as_f64(), Some(0.0), "twin stats: {tw}");
     assert_eq!(last[0].as_f64(), Some(0.0));
+    assert_eq!(
+        tw["reference"].as_str(),
+        Some("announced engagement"),
+        "the twin-node did not hear the node's engagement instant: {tw}"
+    );
     let driven = tw["driven_s"].as_f64().unwrap();
     assert!(driven > 10.0, "driven for {driven} s only: {tw}");
     assert!(nd["scans"].as_u64().unwrap() > 100, "{nd}");
