@@ -202,9 +202,12 @@ pub fn load_supervisely(root: &Path) -> Result<Vec<(BScan, LabelMap)>> {
 /// real-time inference window: `rows` full-resolution rows around the
 /// retina and `cols` columns at a lateral decimation drawn per crop (the
 /// loop's in half the crops, else 8, 4, 2 or 1 so the net also sees finer
-/// sampling),
-/// with intensity gain/offset jitter. Batches are pure functions of
-/// (seed, epoch, step).
+/// sampling), with intensity gain/offset jitter. A fraction of the batches
+/// are whole-height crops instead (`full_rows` rows, `full_cols` columns,
+/// decimation 1 in half of them, else 2, 4 or the loop's), so the net also
+/// labels a whole B-scan (`--unet-mode full`: vitreous far above the
+/// retina, choroid and sclera below it), which the band never shows.
+/// Batches are pure functions of (seed, epoch, step).
 pub struct PoolData {
     pub train: Vec<(BScan, LabelMap)>,
     pub val: Vec<(BScan, LabelMap)>,
@@ -214,6 +217,11 @@ pub struct PoolData {
     pub rows_above: usize,
     /// The loop's lateral decimation (half the crops use it).
     pub decimate: usize,
+    /// Fraction of batches that are whole-height crops.
+    pub full_fraction: f64,
+    /// Rows and columns of a whole-height crop (multiples of 32).
+    pub full_rows: usize,
+    pub full_cols: usize,
     pub seed: u64,
     pub desc: String,
 }
@@ -239,23 +247,28 @@ impl PoolData {
 impl TrainData for PoolData {
     fn train_batch(&mut self, epoch: usize, step: usize) -> Result<Batch, UnetError> {
         let mut rng = Rng::derive(self.seed, &format!("batch-{epoch}-{step}"));
-        let (h, wc) = (self.rows, self.cols);
+        let full = rng.uniform() < self.full_fraction;
+        let (h, wc) = if full {
+            (self.full_rows, self.full_cols)
+        } else {
+            (self.rows, self.cols)
+        };
         let mut x = vec![0f32; self.batch * h * wc];
         let mut y = vec![0u8; self.batch * h * wc];
         for b in 0..self.batch {
             let (img, lab) = &self.train[rng.below(self.train.len())];
             let a_scans = img.a_scans();
             let u = rng.uniform();
-            let d = if u < 0.5 {
-                self.decimate
-            } else if u < 0.65 {
-                8
-            } else if u < 0.8 {
-                4
-            } else if u < 0.9 {
-                2
-            } else {
-                1
+            let d = match (full, u) {
+                (true, u) if u < 0.5 => 1,
+                (true, u) if u < 0.7 => 2,
+                (true, u) if u < 0.85 => 4,
+                (true, _) => self.decimate,
+                (false, u) if u < 0.5 => self.decimate,
+                (false, u) if u < 0.65 => 8,
+                (false, u) if u < 0.8 => 4,
+                (false, u) if u < 0.9 => 2,
+                (false, _) => 1,
             };
             let used = a_scans.div_ceil(d);
             // Where the decimated image is wider than the crop, a random
@@ -270,25 +283,29 @@ impl TrainData for PoolData {
             } else {
                 (img.clone(), lab.clone())
             };
-            // The band as the loop places it, followed column by column,
-            // jittered by +-64 rows.
-            let base = realtime_window(
-                std::slice::from_ref(&img),
-                h,
-                self.rows_above,
-                self.decimate,
-                32,
-            );
-            let jit = rng.range(-64.0, 64.0).round() as isize;
-            let max0 = img.rows().saturating_sub(h) as isize;
             let col_offset = if used <= wc { (wc - used) / 2 } else { 0 };
-            let row0 = (0..wc)
-                .map(|j| {
-                    let src = (j.saturating_sub(col_offset) * d + d / 2).min(a_scans - 1);
-                    let jj = (base.col_offset + src / self.decimate).min(base.cols - 1);
-                    (base.row0[jj] as isize + jit).clamp(0, max0) as usize
-                })
-                .collect();
+            let row0 = if full {
+                vec![rng.below(img.rows().saturating_sub(h) + 1); wc]
+            } else {
+                // The band as the loop places it, followed column by
+                // column, jittered by +-64 rows.
+                let base = realtime_window(
+                    std::slice::from_ref(&img),
+                    h,
+                    self.rows_above,
+                    self.decimate,
+                    32,
+                );
+                let jit = rng.range(-64.0, 64.0).round() as isize;
+                let max0 = img.rows().saturating_sub(h) as isize;
+                (0..wc)
+                    .map(|j| {
+                        let src = (j.saturating_sub(col_offset) * d + d / 2).min(a_scans - 1);
+                        let jj = (base.col_offset + src / self.decimate).min(base.cols - 1);
+                        (base.row0[jj] as isize + jit).clamp(0, max0) as usize
+                    })
+                    .collect()
+            };
             let w = Window {
                 row0,
                 rows: h,
@@ -393,6 +410,62 @@ mod tests {
         {"classTitle":"rpe","geometryType":"line","points":{"exterior":[[19,50],[5,45]],"interior":[]}},
         {"classTitle":"tool","geometryType":"line","points":{"exterior":[[2,0],[8,12]],"interior":[]}}
       ]}"#;
+
+    fn twin_pool(full_fraction: f64) -> PoolData {
+        let spec = mocomp_twin::TwinSpec::default();
+        let s = mocomp_experiment::scenes::render_scene(&spec, 7).unwrap();
+        let pairs: Vec<(BScan, LabelMap)> = s
+            .scan
+            .bscans
+            .into_iter()
+            .zip(s.scan.truth.unwrap())
+            .collect();
+        PoolData {
+            train: pairs.clone(),
+            val: pairs,
+            batch: 3,
+            rows: 352,
+            cols: 64,
+            rows_above: 160,
+            decimate: 16,
+            full_fraction,
+            full_rows: 1024,
+            full_cols: 32,
+            seed: 3,
+            desc: String::new(),
+        }
+    }
+
+    #[test]
+    fn whole_height_crops_show_the_whole_a_scan() {
+        let mut all = twin_pool(1.0);
+        let b = all.train_batch(0, 0).unwrap();
+        assert_eq!((b.rows, b.cols), (1024, 32));
+        // Every column holds the ILM and the RPE below it, at the rows of
+        // some A-scan's labels (the crop starts at row 0).
+        for j in 0..b.cols {
+            let col: Vec<u8> = (0..b.rows).map(|r| b.y[r * b.cols + j]).collect();
+            let ilm = col.iter().position(|&v| v == Label::Ilm as u8).unwrap();
+            let rpe = col.iter().position(|&v| v == Label::Rpe as u8).unwrap();
+            assert!(ilm > 100 && rpe > ilm, "column {j}: ILM {ilm}, RPE {rpe}");
+        }
+        let mut none = twin_pool(0.0);
+        let b = none.train_batch(0, 0).unwrap();
+        assert_eq!((b.rows, b.cols), (352, 64));
+        // Some batches of a mixed run are whole-height, the same ones again.
+        let mut mixed = twin_pool(0.25);
+        let shapes: Vec<usize> = (0..16)
+            .map(|s| mixed.train_batch(1, s).unwrap().rows)
+            .collect();
+        assert!(
+            shapes.contains(&1024) && shapes.contains(&352),
+            "{shapes:?}"
+        );
+        let again: Vec<usize> = (0..16)
+            .map(|s| mixed.train_batch(1, s).unwrap().rows)
+            .collect();
+        assert_eq!(shapes, again);
+    }
 
     #[test]
     fn polylines_become_top_surfaces() {

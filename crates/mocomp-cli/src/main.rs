@@ -138,6 +138,10 @@ pub(crate) struct TrainArgs {
     /// Early stopping: epochs without a better validation loss.
     #[arg(long, default_value_t = 3)]
     pub patience: usize,
+    /// Fraction of the batches that are whole-height crops (32 columns), so
+    /// the net also serves `--unet-mode full`; the rest are real-time bands.
+    #[arg(long, default_value_t = 0.25)]
+    pub full_crops: f64,
     /// Start from these weights (fine-tuning).
     #[arg(long)]
     pub init: Option<PathBuf>,

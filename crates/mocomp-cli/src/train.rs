@@ -35,6 +35,9 @@ fn twin_pool(
 
 pub fn run(a: &TrainArgs, command: &str) -> Result<()> {
     let arch = UnetConfig::preset(&a.arch).map_err(user)?;
+    if !(0.0..=1.0).contains(&a.full_crops) {
+        return Err(user("--full-crops must be a fraction in 0..1"));
+    }
     if a.batch == 0 || a.scenes == 0 || a.val_scenes == 0 {
         return Err(user(
             "--batch, --scenes and --val-scenes must be at least 1",
@@ -109,6 +112,12 @@ pub fn run(a: &TrainArgs, command: &str) -> Result<()> {
         }
     };
     pb.finish_and_clear();
+    // Whole-height crops: the shortest scan's rows, a multiple of the
+    // strides' product.
+    let full_rows = train.iter().map(|(b, _)| b.rows()).min().unwrap_or(0) / 32 * 32;
+    if a.full_crops > 0.0 && full_rows == 0 {
+        return Err(user("--full-crops: the scans are shorter than 32 rows"));
+    }
     let mut data = PoolData {
         train,
         val,
@@ -117,6 +126,9 @@ pub fn run(a: &TrainArgs, command: &str) -> Result<()> {
         cols,
         rows_above,
         decimate: dec,
+        full_fraction: a.full_crops,
+        full_rows,
+        full_cols: 32,
         seed: a.seed,
         desc,
     };
@@ -201,8 +213,19 @@ fn write_model(t: &Trainer, data: &PoolData, a: &TrainArgs, command: &str) -> Re
         input: format!(
             "one B-scan as f32 raw 8-bit intensities (0..255, no normalisation); trained on real-time windows \
              of {} rows x {} columns; labels 0 background, 1 needle, 2 ILM (ILM to RPE), 3 RPE (8-row band); \
-             MONAI key names",
-            data.rows, data.cols
+             MONAI key names{}",
+            data.rows,
+            data.cols,
+            if data.full_fraction > 0.0 {
+                format!(
+                    "; {:.0}% of the batches whole-height crops ({} rows x {} columns) for full mode",
+                    data.full_fraction * 100.0,
+                    data.full_rows,
+                    data.full_cols
+                )
+            } else {
+                String::new()
+            }
         ),
         data: data.describe(),
         seed: s.config.seed,

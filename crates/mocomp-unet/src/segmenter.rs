@@ -77,6 +77,9 @@ pub struct UnetSegmenter {
     input: Vec<f32>,
     logits: Vec<f32>,
     argmax: Vec<u8>,
+    /// Sub-row ILM and RPE tops (B-scan rows; NaN: none) of each input
+    /// column of each B-scan of the last batch, `[b * cols + j]`.
+    tops: Vec<[f64; 2]>,
     /// The last window used (for tests and overlays).
     pub last_window: Option<Window>,
 }
@@ -107,6 +110,7 @@ impl UnetSegmenter {
             input: Vec::new(),
             logits: Vec::new(),
             argmax: Vec::new(),
+            tops: Vec::new(),
             last_window: None,
         })
     }
@@ -172,6 +176,8 @@ impl UnetSegmenter {
         }
         let w = self.window(bscans);
         self.run_window(bscans, &w)?;
+        self.tops.clear();
+        self.tops.resize(bscans.len() * w.cols, [f64::NAN; 2]);
         for (b, lab) in out.iter_mut().enumerate() {
             for col in 0..a_scans {
                 lab.a_scan_mut(col).fill(0);
@@ -185,8 +191,8 @@ impl UnetSegmenter {
         } = self.mode
         {
             if decimate > 1 {
-                for (img, lab) in bscans.iter().zip(out.iter_mut()) {
-                    interpolate_layers(&w, lab);
+                for (b, (img, lab)) in bscans.iter().zip(out.iter_mut()).enumerate() {
+                    interpolate_layers(&w, &self.tops[b * w.cols..(b + 1) * w.cols], lab);
                     self.refine_needle(img, &w, lab);
                 }
             }
@@ -244,6 +250,13 @@ impl UnetSegmenter {
                 }
             }
             *a = best;
+        }
+        use mocomp_core::Label;
+        for j in 0..wc {
+            let t = &mut self.tops[b * wc + j];
+            for (i, cls) in [Label::Ilm, Label::Rpe].into_iter().enumerate() {
+                t[i] = subrow_top(&self.argmax, lg, wc, j, cls as u8) + w.row0[j] as f64;
+            }
         }
         let last = (w.col0 + (wc - w.col_offset) * w.decimate).min(a_scans);
         for col in w.col0..last {
@@ -353,21 +366,59 @@ impl UnetSegmenter {
     }
 }
 
+/// Sub-row top of class `cls` in window column `j` (window rows; NaN if
+/// absent): the zero crossing of (logit of `cls` - logit of the class
+/// labelled just above) between the first row labelled `cls` and the row
+/// above, + 0.5, so that a crossing halfway between the rows gives the
+/// integer top row back. The net's output is smooth across columns: its
+/// integer tops move in whole-row steps over hundreds of A-scans at once,
+/// a quantisation that averaging over columns cannot remove.
+fn subrow_top(argmax: &[u8], lg: &[f32], wc: usize, j: usize, cls: u8) -> f64 {
+    let plane = argmax.len();
+    let h = plane / wc;
+    let Some(r) = (0..h).find(|&r| argmax[r * wc + j] == cls) else {
+        return f64::NAN;
+    };
+    if r == 0 {
+        return 0.0;
+    }
+    let (p0, p1) = ((r - 1) * wc + j, r * wc + j);
+    let above = argmax[p0] as usize;
+    let c = cls as usize;
+    let d0 = f64::from(lg[c * plane + p0] - lg[above * plane + p0]);
+    let d1 = f64::from(lg[c * plane + p1] - lg[above * plane + p1]);
+    // A non-rising (or NaN) difference has no crossing to interpolate.
+    if d1.partial_cmp(&d0) != Some(std::cmp::Ordering::Greater) {
+        return r as f64;
+    }
+    ((r - 1) as f64 + (-d0 / (d1 - d0)).clamp(0.0, 1.0)) + 0.5
+}
+
+/// A low-discrepancy offset in [0, 1) per A-scan: `floor(v + dither(c))`
+/// over neighbouring A-scans averages to `v`, so a sub-row surface survives
+/// in an integer label map for a consumer that averages over columns (the
+/// template registration) while each A-scan moves by less than a row.
+fn dither(c: usize) -> f64 {
+    (c as f64 * 0.618_033_988_749_895).fract()
+}
+
 /// Between two sampled A-scans that both have an ILM, the A-scans in
-/// between get the ILM and RPE top rows interpolated linearly (instead of
-/// the nearest sample's, a staircase that costs the per-B-scan template
-/// registration its sub-row accuracy). Labels follow the twin's
-/// convention: ILM from the ILM row to the RPE row, an 8-row RPE band.
-fn interpolate_layers(w: &Window, lab: &mut LabelMap) {
+/// between get the ILM and RPE top rows interpolated linearly
+/// from the samples' sub-row tops (`tops`, per input column) and quantised
+/// with [`dither`] (instead of the nearest sample's integer row, a
+/// staircase that costs the per-B-scan template registration its sub-row
+/// accuracy). Labels follow the twin's convention: ILM from the ILM row to
+/// the RPE row, an 8-row RPE band.
+fn interpolate_layers(w: &Window, tops: &[[f64; 2]], lab: &mut LabelMap) {
     use mocomp_core::Label;
     const RPE_BAND: usize = 8;
     if w.decimate < 2 {
         return;
     }
     let (a_scans, rows) = (lab.a_scans(), lab.rows());
-    let samples: Vec<(usize, Option<usize>, Option<usize>)> = (0..w.cols)
-        .filter_map(|j| source_col(w, j, a_scans))
-        .map(|c| (c, lab.top_row(c, Label::Ilm), lab.top_row(c, Label::Rpe)))
+    let top = |v: f64| v.is_finite().then_some(v);
+    let samples: Vec<(usize, Option<f64>, Option<f64>)> = (0..w.cols)
+        .filter_map(|j| source_col(w, j, a_scans).map(|c| (c, top(tops[j][0]), top(tops[j][1]))))
         .collect();
     for pair in samples.windows(2) {
         let ((c0, Some(i0), r0), (c1, Some(i1), r1)) = (pair[0], pair[1]) else {
@@ -375,7 +426,7 @@ fn interpolate_layers(w: &Window, lab: &mut LabelMap) {
         };
         for c in c0 + 1..c1 {
             let t = (c - c0) as f64 / (c1 - c0) as f64;
-            let lerp = |a: usize, b: usize| (a as f64 + t * (b as f64 - a as f64)).round() as usize;
+            let lerp = |a: f64, b: f64| (a + t * (b - a) + dither(c)).floor().max(0.0) as usize;
             let ilm = lerp(i0, i1).min(rows);
             let rpe = match (r0, r1) {
                 (Some(a), Some(b)) => Some(lerp(a, b).min(rows)),
@@ -614,5 +665,74 @@ impl Segmenter for UnetSegmenter {
         self.segment_bscans(&scan.bscans, out)
             .map(|_| ())
             .map_err(|e| PerceptionError::BadScan(e.to_string()))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use mocomp_core::Label;
+
+    /// One input column of 4-class logits whose ILM-minus-background logit
+    /// crosses zero at `x0` (window rows): background above, ILM below.
+    fn column(h: usize, x0: f64) -> (Vec<u8>, Vec<f32>) {
+        let mut lg = vec![0.0f32; 4 * h];
+        let mut am = vec![0u8; h];
+        for r in 0..h {
+            let d = 2.0 * (r as f64 - x0);
+            lg[Label::Ilm as usize * h + r] = d as f32;
+            if d > 0.0 {
+                am[r] = Label::Ilm as u8;
+            }
+        }
+        (am, lg)
+    }
+
+    #[test]
+    fn the_sub_row_top_is_the_logit_crossing() {
+        for x0 in [9.5, 9.8, 10.2, 10.45] {
+            let (am, lg) = column(32, x0);
+            let top = subrow_top(&am, &lg, 1, 0, Label::Ilm as u8);
+            assert!((top - (x0 + 0.5)).abs() < 1e-5, "{x0}: {top}");
+            // Rounded, it is the argmax's first ILM row.
+            let first = am.iter().position(|&a| a == Label::Ilm as u8).unwrap();
+            assert_eq!(top.round() as usize, first, "{x0}");
+        }
+        let (am, lg) = column(32, 40.0);
+        assert!(subrow_top(&am, &lg, 1, 0, Label::Ilm as u8).is_nan());
+    }
+
+    #[test]
+    fn interpolated_a_scans_keep_a_flat_sub_row_surface_on_average() {
+        // Samples every 16th A-scan, all with their ILM top at 100.3 rows
+        // and the RPE at 180.7: an integer label map of a flat surface.
+        let (a_scans, rows, d) = (1000, 256, 16);
+        let w = Window {
+            row0: vec![0; 64],
+            rows,
+            cols: 64,
+            col_offset: 0,
+            decimate: d,
+            col0: 0,
+        };
+        let tops = vec![[100.3, 180.7]; 64];
+        let mut lab = LabelMap::zeros(a_scans, rows);
+        interpolate_layers(&w, &tops, &mut lab);
+        let mut ilm = Vec::new();
+        let mut rpe = Vec::new();
+        let samples: Vec<usize> = (0..64).filter_map(|j| source_col(&w, j, a_scans)).collect();
+        for pair in samples.windows(2) {
+            for cc in pair[0] + 1..pair[1] {
+                ilm.push(lab.top_row(cc, Label::Ilm).unwrap() as f64);
+                rpe.push(lab.top_row(cc, Label::Rpe).unwrap() as f64);
+            }
+        }
+        let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len() as f64;
+        // Rounding would give 100 and 181 everywhere (0.3 rows = 1 um off).
+        assert!((mean(&ilm) - 100.3).abs() < 0.02, "{}", mean(&ilm));
+        assert!((mean(&rpe) - 180.7).abs() < 0.02, "{}", mean(&rpe));
+        // Each A-scan moves by less than a row.
+        assert!(ilm.iter().all(|&r| r == 100.0 || r == 101.0));
+        assert!(rpe.iter().all(|&r| r == 180.0 || r == 181.0));
     }
 }
