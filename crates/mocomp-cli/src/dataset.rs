@@ -219,9 +219,11 @@ pub struct PoolData {
     pub decimate: usize,
     /// Fraction of batches that are whole-height crops.
     pub full_fraction: f64,
-    /// Rows and columns of a whole-height crop (multiples of 32).
+    /// Rows and columns of a whole-height crop (multiples of 32), and the
+    /// crops in such a batch.
     pub full_rows: usize,
     pub full_cols: usize,
+    pub full_batch: usize,
     pub seed: u64,
     pub desc: String,
 }
@@ -248,14 +250,14 @@ impl TrainData for PoolData {
     fn train_batch(&mut self, epoch: usize, step: usize) -> Result<Batch, UnetError> {
         let mut rng = Rng::derive(self.seed, &format!("batch-{epoch}-{step}"));
         let full = rng.uniform() < self.full_fraction;
-        let (h, wc) = if full {
-            (self.full_rows, self.full_cols)
+        let (h, wc, n) = if full {
+            (self.full_rows, self.full_cols, self.full_batch)
         } else {
-            (self.rows, self.cols)
+            (self.rows, self.cols, self.batch)
         };
-        let mut x = vec![0f32; self.batch * h * wc];
-        let mut y = vec![0u8; self.batch * h * wc];
-        for b in 0..self.batch {
+        let mut x = vec![0f32; n * h * wc];
+        let mut y = vec![0u8; n * h * wc];
+        for b in 0..n {
             let (img, lab) = &self.train[rng.below(self.train.len())];
             let a_scans = img.a_scans();
             let u = rng.uniform();
@@ -327,7 +329,7 @@ impl TrainData for PoolData {
             }
         }
         Ok(Batch {
-            n: self.batch,
+            n,
             rows: h,
             cols: wc,
             x,
@@ -431,6 +433,7 @@ mod tests {
             full_fraction,
             full_rows: 1024,
             full_cols: 32,
+            full_batch: 2,
             seed: 3,
             desc: String::new(),
         }
@@ -440,7 +443,7 @@ mod tests {
     fn whole_height_crops_show_the_whole_a_scan() {
         let mut all = twin_pool(1.0);
         let b = all.train_batch(0, 0).unwrap();
-        assert_eq!((b.rows, b.cols), (1024, 32));
+        assert_eq!((b.n, b.rows, b.cols), (2, 1024, 32));
         // Every column holds the ILM and the RPE below it, at the rows of
         // some A-scan's labels (the crop starts at row 0).
         for j in 0..b.cols {

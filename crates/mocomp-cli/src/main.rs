@@ -138,10 +138,17 @@ pub(crate) struct TrainArgs {
     /// Early stopping: epochs without a better validation loss.
     #[arg(long, default_value_t = 3)]
     pub patience: usize,
-    /// Fraction of the batches that are whole-height crops (32 columns), so
-    /// the net also serves `--unet-mode full`; the rest are real-time bands.
-    #[arg(long, default_value_t = 0.25)]
+    /// Fraction of the batches that are whole-height crops, so the net also
+    /// serves `--unet-mode full`; the rest are real-time bands.
+    #[arg(long, default_value_t = 0.0)]
     pub full_crops: f64,
+    /// Columns of a whole-height crop (a multiple of 32): wide enough that
+    /// the deepest features see a B-scan's context, not the crop's edges.
+    #[arg(long, default_value_t = 128)]
+    pub full_crop_cols: usize,
+    /// Whole-height crops per such batch.
+    #[arg(long, default_value_t = 1)]
+    pub full_crop_batch: usize,
     /// Start from these weights (fine-tuning).
     #[arg(long)]
     pub init: Option<PathBuf>,

@@ -38,6 +38,11 @@ pub fn run(a: &TrainArgs, command: &str) -> Result<()> {
     if !(0.0..=1.0).contains(&a.full_crops) {
         return Err(user("--full-crops must be a fraction in 0..1"));
     }
+    if a.full_crop_cols == 0 || a.full_crop_cols % 32 != 0 || a.full_crop_batch == 0 {
+        return Err(user(
+            "--full-crop-cols must be a positive multiple of 32 and --full-crop-batch at least 1",
+        ));
+    }
     if a.batch == 0 || a.scenes == 0 || a.val_scenes == 0 {
         return Err(user(
             "--batch, --scenes and --val-scenes must be at least 1",
@@ -128,7 +133,8 @@ pub fn run(a: &TrainArgs, command: &str) -> Result<()> {
         decimate: dec,
         full_fraction: a.full_crops,
         full_rows,
-        full_cols: 32,
+        full_cols: a.full_crop_cols,
+        full_batch: a.full_crop_batch,
         seed: a.seed,
         desc,
     };
@@ -218,8 +224,9 @@ fn write_model(t: &Trainer, data: &PoolData, a: &TrainArgs, command: &str) -> Re
             data.cols,
             if data.full_fraction > 0.0 {
                 format!(
-                    "; {:.0}% of the batches whole-height crops ({} rows x {} columns) for full mode",
+                    "; {:.0}% of the batches {} whole-height crop(s) of {} rows x {} columns, for full mode",
                     data.full_fraction * 100.0,
+                    data.full_batch,
                     data.full_rows,
                     data.full_cols
                 )
