@@ -249,6 +249,15 @@ fn write_model(t: &Trainer, data: &PoolData, a: &TrainArgs, command: &str) -> Re
             "stopped_early": s.stopped_early,
             "best_epoch": s.best_epoch + 1,
             "best_val_loss": s.best_val_loss,
+            // Fine-tuning: where it started, with that model's own card
+            // when it has one, so the chain back to a from-scratch run is
+            // in this file.
+            "init": a.init.as_ref().map(|p| serde_json::json!({
+                "weights": p.display().to_string(),
+                "card": ModelCard::read(&ModelCard::path_for(p))
+                    .ok()
+                    .and_then(|c| serde_json::to_value(c).ok()),
+            })),
         }),
         validation: s
             .history
