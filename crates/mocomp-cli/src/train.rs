@@ -38,7 +38,7 @@ pub fn run(a: &TrainArgs, command: &str) -> Result<()> {
     if !(0.0..=1.0).contains(&a.full_crops) {
         return Err(user("--full-crops must be a fraction in 0..1"));
     }
-    if a.full_crop_cols == 0 || a.full_crop_cols % 32 != 0 || a.full_crop_batch == 0 {
+    if a.full_crop_cols == 0 || !a.full_crop_cols.is_multiple_of(32) || a.full_crop_batch == 0 {
         return Err(user(
             "--full-crop-cols must be a positive multiple of 32 and --full-crop-batch at least 1",
         ));
