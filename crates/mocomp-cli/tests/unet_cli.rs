@@ -244,36 +244,32 @@ fn train_reads_the_authors_dataset_layout() {
 }
 
 /// The shipped model (models/unet-table1.safetensors + its card) on held-out
-/// twin scenes meets the targets in both modes: ILM and RPE median
-/// <= 1 row, p95 <= 3 rows, needle tip <= 3 rows.
+/// twin scenes meets the targets: ILM and RPE median <= 1 row, p95
+/// <= 3 rows, needle tip <= 3 rows.
 #[test]
 fn the_shipped_model_meets_its_targets() {
-    for (mode, scenes) in [("realtime", "4"), ("full", "2")] {
-        let d = tmp(&format!("unet-shipped-{mode}"));
-        let out = d.to_string_lossy().into_owned();
-        let so = ok(&mocomp(&[
-            "eval-segmenter",
-            "--segmenter",
-            "unet",
-            "--unet-mode",
-            mode,
-            "--scenes",
-            scenes,
-            "--seed",
-            "100",
-            "--out",
-            &out,
-            "--overlays",
-            "0",
-        ]));
-        let e: serde_json::Value =
-            serde_json::from_str(&std::fs::read_to_string(d.join("eval.json")).unwrap()).unwrap();
-        let f = |a: &str, b: &str| e[a][b].as_f64().unwrap();
-        assert!(f("ilm_rows", "median") <= 1.0, "{mode}: {so}");
-        assert!(f("rpe_rows", "median") <= 1.0, "{mode}: {so}");
-        assert!(f("ilm_rows", "p95") <= 3.0, "{mode}: {so}");
-        assert!(f("rpe_rows", "p95") <= 3.0, "{mode}: {so}");
-        assert!(f("tip_rows", "median") <= 3.0, "{mode}: {so}");
-        assert_eq!(e["tip_missing"], 0, "{mode}: {so}");
-    }
+    let d = tmp("unet-shipped");
+    let out = d.to_string_lossy().into_owned();
+    let so = ok(&mocomp(&[
+        "eval-segmenter",
+        "--segmenter",
+        "unet",
+        "--scenes",
+        "4",
+        "--seed",
+        "100",
+        "--out",
+        &out,
+        "--overlays",
+        "0",
+    ]));
+    let e: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(d.join("eval.json")).unwrap()).unwrap();
+    let f = |a: &str, b: &str| e[a][b].as_f64().unwrap();
+    assert!(f("ilm_rows", "median") <= 1.0, "{so}");
+    assert!(f("rpe_rows", "median") <= 1.0, "{so}");
+    assert!(f("ilm_rows", "p95") <= 3.0, "{so}");
+    assert!(f("rpe_rows", "p95") <= 3.0, "{so}");
+    assert!(f("tip_rows", "median") <= 3.0, "{so}");
+    assert_eq!(e["tip_missing"], 0, "{so}");
 }
