@@ -249,7 +249,9 @@ impl PoolData {
 impl TrainData for PoolData {
     fn train_batch(&mut self, epoch: usize, step: usize) -> Result<Batch, UnetError> {
         let mut rng = Rng::derive(self.seed, &format!("batch-{epoch}-{step}"));
-        let full = rng.uniform() < self.full_fraction;
+        // No draw without whole-height crops: band-only runs keep the
+        // batches they had before the option existed.
+        let full = self.full_fraction > 0.0 && rng.uniform() < self.full_fraction;
         let (h, wc, n) = if full {
             (self.full_rows, self.full_cols, self.full_batch)
         } else {
@@ -413,7 +415,7 @@ mod tests {
         {"classTitle":"tool","geometryType":"line","points":{"exterior":[[2,0],[8,12]],"interior":[]}}
       ]}"#;
 
-    fn twin_pool(full_fraction: f64) -> PoolData {
+    fn scene_pool(full_fraction: f64) -> PoolData {
         let spec = mocomp_twin::TwinSpec::default();
         let s = mocomp_experiment::scenes::render_scene(&spec, 7).unwrap();
         let pairs: Vec<(BScan, LabelMap)> = s
@@ -441,7 +443,7 @@ mod tests {
 
     #[test]
     fn whole_height_crops_show_the_whole_a_scan() {
-        let mut all = twin_pool(1.0);
+        let mut all = scene_pool(1.0);
         let b = all.train_batch(0, 0).unwrap();
         assert_eq!((b.n, b.rows, b.cols), (2, 1024, 32));
         // Every column holds the ILM and the RPE below it, at the rows of
@@ -452,11 +454,11 @@ mod tests {
             let rpe = col.iter().position(|&v| v == Label::Rpe as u8).unwrap();
             assert!(ilm > 100 && rpe > ilm, "column {j}: ILM {ilm}, RPE {rpe}");
         }
-        let mut none = twin_pool(0.0);
+        let mut none = scene_pool(0.0);
         let b = none.train_batch(0, 0).unwrap();
         assert_eq!((b.rows, b.cols), (352, 64));
         // Some batches of a mixed run are whole-height, the same ones again.
-        let mut mixed = twin_pool(0.25);
+        let mut mixed = scene_pool(0.25);
         let shapes: Vec<usize> = (0..16)
             .map(|s| mixed.train_batch(1, s).unwrap().rows)
             .collect();

@@ -12,7 +12,7 @@
 //!   background.
 
 use burn::tensor::{Device, Tensor, TensorData};
-use mocomp_core::{B5Scan, BScan, LabelMap};
+use mocomp_core::{B5Scan, BScan, Label, LabelMap};
 use mocomp_perception::{PerceptionError, Segmenter};
 
 use crate::net::{Unet, UnetConfig};
@@ -144,6 +144,12 @@ impl UnetSegmenter {
         }
     }
 
+    /// Whether the A-scans between sampled ones get interpolated layers
+    /// (real-time mode with lateral decimation and the redraw).
+    fn interpolates(&self) -> bool {
+        matches!(self.mode, InferenceMode::Realtime { refine_tip: true, decimate, .. } if decimate > 1)
+    }
+
     /// Runs the net on a batch of B-scans; writes one label map each.
     pub fn segment_bscans(
         &mut self,
@@ -184,17 +190,10 @@ impl UnetSegmenter {
             }
             self.write_labels(b, &w, lab);
         }
-        if let InferenceMode::Realtime {
-            refine_tip: true,
-            decimate,
-            ..
-        } = self.mode
-        {
-            if decimate > 1 {
-                for (b, (img, lab)) in bscans.iter().zip(out.iter_mut()).enumerate() {
-                    interpolate_layers(&w, &self.tops[b * w.cols..(b + 1) * w.cols], lab);
-                    self.refine_needle(img, &w, lab);
-                }
+        if self.interpolates() {
+            for (b, (img, lab)) in bscans.iter().zip(out.iter_mut()).enumerate() {
+                interpolate_layers(&w, &self.tops[b * w.cols..(b + 1) * w.cols], lab);
+                self.refine_needle(img, &w, lab);
             }
         }
         self.input = Vec::new();
@@ -251,11 +250,13 @@ impl UnetSegmenter {
             }
             *a = best;
         }
-        use mocomp_core::Label;
-        for j in 0..wc {
-            let t = &mut self.tops[b * wc + j];
-            for (i, cls) in [Label::Ilm, Label::Rpe].into_iter().enumerate() {
-                t[i] = subrow_top(&self.argmax, lg, wc, j, cls as u8) + w.row0[j] as f64;
+        // Sub-row tops, for the A-scans interpolated between samples.
+        if self.interpolates() {
+            for j in 0..wc {
+                let t = &mut self.tops[b * wc + j];
+                for (i, cls) in [Label::Ilm, Label::Rpe].into_iter().enumerate() {
+                    t[i] = subrow_top(&self.argmax, lg, wc, j, cls as u8) + w.row0[j] as f64;
+                }
             }
         }
         let last = (w.col0 + (wc - w.col_offset) * w.decimate).min(a_scans);
@@ -281,13 +282,13 @@ impl UnetSegmenter {
     /// step (8 A-scans, ~13 rows along a 31 degree needle) short.
     fn refine_needle(&self, img: &BScan, w: &Window, lab: &mut LabelMap) {
         const BAND: usize = 8;
-        let needle = mocomp_core::Label::Needle as u8;
+        let needle = Label::Needle as u8;
         let (a_scans, rows) = (lab.a_scans(), lab.rows());
         let d = w.decimate;
         let mut pts: Vec<(usize, usize)> = Vec::with_capacity(w.cols);
         for j in 0..w.cols {
             if let Some(c) = source_col(w, j, a_scans) {
-                if let Some(r) = lab.top_row(c, mocomp_core::Label::Needle) {
+                if let Some(r) = lab.top_row(c, Label::Needle) {
                     pts.push((c, r));
                 }
             }
@@ -410,7 +411,6 @@ fn dither(c: usize) -> f64 {
 /// accuracy). Labels follow the twin's convention: ILM from the ILM row to
 /// the RPE row, an 8-row RPE band.
 fn interpolate_layers(w: &Window, tops: &[[f64; 2]], lab: &mut LabelMap) {
-    use mocomp_core::Label;
     const RPE_BAND: usize = 8;
     if w.decimate < 2 {
         return;
@@ -671,7 +671,6 @@ impl Segmenter for UnetSegmenter {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use mocomp_core::Label;
 
     /// One input column of 4-class logits whose ILM-minus-background logit
     /// crosses zero at `x0` (window rows): background above, ILM below.
