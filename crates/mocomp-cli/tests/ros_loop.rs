@@ -86,6 +86,11 @@ kind = "predictive"
 kind = "classical"
 "#;
 
+/// The robot's own servo delay in the twin-node, s (the twin's default
+/// 0.02 s robot latency less the ROS transport the two processes really
+/// have between them).
+const TWIN_NODE_SERVO_S: f64 = 0.005;
+
 #[test]
 fn twin_node_and_node_close_the_loop_over_a_real_master() {
     let _g = SERIAL.lock().unwrap_or_else(|p| p.into_inner());
@@ -95,12 +100,21 @@ fn twin_node_and_node_close_the_loop_over_a_real_master() {
     let cfg = d.join("loop.toml");
     std::fs::write(&cfg, CONFIG).unwrap();
     let cfg_s = cfg.to_str().unwrap();
+    // The twin's robot latency models ROS-over-TCP plus a servo cycle
+    // (docs/twin.md); between the two processes the transport is real, so
+    // the twin-node's robot keeps the servo cycle only.
+    let twin_cfg = d.join("twin.toml");
+    std::fs::write(
+        &twin_cfg,
+        format!("{CONFIG}\n[twin.robot]\nlatency_s = {TWIN_NODE_SERVO_S}\n"),
+    )
+    .unwrap();
     let twin_stats = d.join("twin.json");
     let node_stats = d.join("node.json");
     let mut twin = spawn(
         &[
             "twin-node",
-            cfg_s,
+            twin_cfg.to_str().unwrap(),
             "--duration",
             "40",
             "--stats",
