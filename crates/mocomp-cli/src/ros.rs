@@ -858,9 +858,12 @@ pub fn twin_node(a: &TwinNodeArgs) -> Result<()> {
             return Ok(());
         }
         twin.advance_to(t);
-        recent.push_back((t, twin.truth().distance_um()));
-        while recent.front().is_some_and(|r| t - r.0 > 1.0) {
-            recent.pop_front();
+        // Only needed until the node's engagement instant is heard.
+        if !announced {
+            recent.push_back((t, twin.truth().distance_um()));
+            while recent.front().is_some_and(|r| t - r.0 > 1.0) {
+                recent.pop_front();
+            }
         }
         while let Some(m) = engaged_in.try_recv() {
             match m {
