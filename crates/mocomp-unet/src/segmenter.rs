@@ -193,7 +193,7 @@ impl UnetSegmenter {
         if self.interpolates() {
             for (b, (img, lab)) in bscans.iter().zip(out.iter_mut()).enumerate() {
                 interpolate_layers(&w, &self.tops[b * w.cols..(b + 1) * w.cols], lab);
-                self.refine_needle(img, &w, lab);
+                Self::refine_needle(img, &w, lab);
             }
         }
         self.input = Vec::new();
@@ -280,7 +280,7 @@ impl UnetSegmenter {
     /// while the image stays as bright as the needle's labelled top (at
     /// most 1.5 sampling steps): decimation alone leaves the tip up to one
     /// step (8 A-scans, ~13 rows along a 31 degree needle) short.
-    fn refine_needle(&self, img: &BScan, w: &Window, lab: &mut LabelMap) {
+    fn refine_needle(img: &BScan, w: &Window, lab: &mut LabelMap) {
         const BAND: usize = 8;
         let needle = Label::Needle as u8;
         let (a_scans, rows) = (lab.a_scans(), lab.rows());
@@ -296,10 +296,28 @@ impl UnetSegmenter {
         if pts.is_empty() {
             return;
         }
+        // The needle's brightness: its labelled tops' median, times 0.6.
+        let mut lvl: Vec<u8> = pts
+            .iter()
+            .map(|&(c, r)| img.a_scan(c)[r.min(rows - 1)])
+            .collect();
+        lvl.sort_unstable();
+        let thr = (lvl[lvl.len() / 2] as f64 * 0.6) as u8;
+        let bright = |c: usize, r: usize| -> bool {
+            let a = img.a_scan(c);
+            let r = r.min(rows - 1);
+            a[r.saturating_sub(1)..(r + 3).min(rows)]
+                .iter()
+                .any(|&v| v >= thr)
+        };
+        keep_bright_run(&mut pts, d, bright);
         for c in 0..a_scans {
             for v in lab.a_scan_mut(c).iter_mut().filter(|v| **v == needle) {
                 *v = 0;
             }
+        }
+        if !comes_from_above(&pts, w, a_scans) {
+            return;
         }
         let draw = |lab: &mut LabelMap, c: usize, r: usize| {
             let a = lab.a_scan_mut(c);
@@ -337,12 +355,6 @@ impl UnetSegmenter {
         };
         let slope = (rt as f64 - rn as f64) / (ct as f64 - cn as f64);
         let step: isize = if ct > cn { 1 } else { -1 };
-        let mut lvl: Vec<u8> = pts
-            .iter()
-            .map(|&(c, r)| img.a_scan(c)[r.min(rows - 1)])
-            .collect();
-        lvl.sort_unstable();
-        let thr = (lvl[lvl.len() / 2] as f64 * 0.6) as u8;
         for k in 1..=(d + d / 2) as isize {
             let c = ct as isize + step * k;
             if c < 0 || c >= a_scans as isize {
@@ -353,18 +365,81 @@ impl UnetSegmenter {
                 break;
             }
             let (c, r) = (c as usize, r as usize);
-            let a = img.a_scan(c);
-            let peak = a[r.saturating_sub(1)..(r + 3).min(rows)]
-                .iter()
-                .copied()
-                .max()
-                .unwrap_or(0);
-            if peak < thr {
+            if !bright(c, r) {
                 break;
             }
             draw(lab, c, r);
         }
     }
+}
+
+/// Keeps the needle's sampled tops (ascending columns) that one straight,
+/// bright needle explains: two neighbouring samples (at most `d` A-scans
+/// apart) are one needle only if the image is bright (`bright(col, row)`)
+/// on the line between them in at least half the A-scans in between.
+/// Where a link is dark the samples split into runs; the run with the most
+/// samples is kept (on a tie, the one reaching highest: the shaft comes
+/// from above). Why: with the tip near the image's top the net may label a
+/// lone needle sample on the bright ILM at the shadow's edge; joined to the
+/// shaft it became a steep line through the dark vitreous and a tip 100+
+/// rows too deep (paper-fig4a seed 13), which the no-go rule acted on.
+fn keep_bright_run(pts: &mut Vec<(usize, usize)>, d: usize, bright: impl Fn(usize, usize) -> bool) {
+    let linked = |a: (usize, usize), b: (usize, usize)| -> bool {
+        if b.0 - a.0 > d || b.0 - a.0 < 2 {
+            return true;
+        }
+        let inner = b.0 - a.0 - 1;
+        let lit = (a.0 + 1..b.0)
+            .filter(|&cc| {
+                let t = (cc - a.0) as f64 / (b.0 - a.0) as f64;
+                let r = (a.1 as f64 + t * (b.1 as f64 - a.1 as f64)).round() as usize;
+                bright(cc, r)
+            })
+            .count();
+        2 * lit >= inner
+    };
+    // Best run so far: (start, end, top row); runs are split at dark links.
+    let (mut best, mut start) = ((0usize, 0usize, usize::MAX), 0usize);
+    for i in 0..pts.len() {
+        let ends = i + 1 == pts.len() || !linked(pts[i], pts[i + 1]);
+        if !ends {
+            continue;
+        }
+        let top = pts[start..=i]
+            .iter()
+            .map(|p| p.1)
+            .min()
+            .unwrap_or(usize::MAX);
+        let (n, bn) = (i + 1 - start, best.1 - best.0);
+        if n > bn || (n == bn && top < best.2) {
+            best = (start, i + 1, top);
+        }
+        start = i + 1;
+    }
+    if best.1 - best.0 < pts.len() {
+        pts.truncate(best.1);
+        pts.drain(..best.0);
+    }
+}
+
+/// Whether the needle's kept samples (ascending columns) come into view
+/// from above, as a needle held from outside the eye does: the shallowest
+/// sample lies within one sampling step along the needle's own slope (plus
+/// 8 rows) of the window's top at its column, or the needle reaches a side
+/// of the image. A run that starts in mid-image (a lone sample on the ILM
+/// at the shadow's edge, while the real tip is at or above the image's
+/// top) is not a needle.
+fn comes_from_above(pts: &[(usize, usize)], w: &Window, a_scans: usize) -> bool {
+    let d = w.decimate.max(1);
+    let slope = pts
+        .windows(2)
+        .map(|p| p[1].1.abs_diff(p[0].1) as f64 / (p[1].0 - p[0].0).max(1) as f64)
+        .fold(0.0, f64::max);
+    let reach = (slope * d as f64).ceil() as usize + 8;
+    pts.iter().any(|&(c, r)| {
+        let j = (w.col_offset + c.saturating_sub(w.col0) / d).min(w.row0.len() - 1);
+        r <= w.row0[j] + reach || c < d || c + d >= a_scans
+    })
 }
 
 /// Sub-row top of class `cls` in window column `j` (window rows; NaN if
@@ -699,6 +774,79 @@ mod tests {
         }
         let (am, lg) = column(32, 40.0);
         assert!(subrow_top(&am, &lg, 1, 0, Label::Ilm as u8).is_nan());
+    }
+
+    /// A B-scan with a bright needle from the top (row 0 at A-scan 200,
+    /// 1.5 rows per A-scan) to its tip at A-scan `tip_col`, and a bright
+    /// retina from row 300 right of A-scan 340; the decimated labels mark
+    /// the needle's top at the sampled A-scans it crosses and, spuriously,
+    /// at the sampled A-scan `lone` on the ILM.
+    fn needle_scene(tip_col: usize, lone: usize) -> (BScan, Window, LabelMap) {
+        let (a_scans, rows, d) = (1000, 1024, 16);
+        let mut img = BScan::zeros(a_scans, rows);
+        let mut lab = LabelMap::zeros(a_scans, rows);
+        let needle_row = |c: usize| ((c as f64 - 200.0) * 1.5).round() as usize;
+        for c in 0..a_scans {
+            let a = img.a_scan_mut(c);
+            a.fill(20);
+            if c > 340 {
+                a[300..400].fill(150);
+            }
+            if (200..=tip_col).contains(&c) {
+                let r = needle_row(c);
+                a[r..r + 4].fill(220);
+            }
+        }
+        let w = Window {
+            row0: vec![0; 64],
+            rows: 352,
+            cols: 64,
+            col_offset: 0,
+            decimate: d,
+            col0: 0,
+        };
+        for c in (0..64).filter_map(|j| source_col(&w, j, a_scans)) {
+            if (200..=tip_col).contains(&c) {
+                let r = needle_row(c);
+                lab.a_scan_mut(c)[r..r + 4].fill(Label::Needle as u8);
+            }
+        }
+        lab.a_scan_mut(lone)[300..304].fill(Label::Needle as u8);
+        (img, w, lab)
+    }
+
+    fn deepest_needle(lab: &LabelMap) -> Option<(usize, usize)> {
+        (0..lab.a_scans())
+            .filter_map(|c| lab.top_row(c, Label::Needle).map(|r| (c, r)))
+            .max_by_key(|p| p.1)
+    }
+
+    #[test]
+    fn a_lone_needle_sample_off_the_shaft_is_dropped() {
+        // Samples at A-scans 8, 24, ...: the needle crosses 200..=330, the
+        // spurious sample sits at 344 on the retina, 90 rows below the tip.
+        let (img, w, mut lab) = needle_scene(330, 344);
+        UnetSegmenter::refine_needle(&img, &w, &mut lab);
+        let (c, r) = deepest_needle(&lab).unwrap();
+        assert!(
+            c.abs_diff(330) <= 2 && r.abs_diff(195) <= 3,
+            "tip at ({c}, {r})"
+        );
+        assert!(lab.top_row(344, Label::Needle).is_none());
+    }
+
+    #[test]
+    fn a_needle_that_does_not_come_from_above_is_no_needle() {
+        // The needle is above the image (no sample on it); only the
+        // spurious sample on the ILM is labelled.
+        let (img, w, mut lab) = needle_scene(0, 344);
+        UnetSegmenter::refine_needle(&img, &w, &mut lab);
+        assert_eq!(deepest_needle(&lab), None);
+        // The same lone sample at the image's side is kept: a needle may
+        // come in from a side.
+        let (img, w, mut lab) = needle_scene(0, 8);
+        UnetSegmenter::refine_needle(&img, &w, &mut lab);
+        assert!(deepest_needle(&lab).is_some());
     }
 
     #[test]
