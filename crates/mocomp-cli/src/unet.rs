@@ -103,6 +103,7 @@ mod imp {
                     rows_above: 160,
                     decimate: 1,
                     refine_tip: false,
+                    refine_ilm: false,
                 },
             };
             Ok(Box::new(UnetSegmenter::new(net, ucfg, m).map_err(cfg_err)?))

@@ -85,6 +85,7 @@ fn main() {
                 rows_above,
                 decimate,
                 refine_tip: false,
+                refine_ilm: false,
             },
             m => m,
         },

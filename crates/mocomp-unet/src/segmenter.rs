@@ -33,6 +33,10 @@ pub enum InferenceMode {
         /// Redraw the needle at every A-scan, following its line to where
         /// the image says it ends (decimation blurs where the tip is).
         refine_tip: bool,
+        /// Place the ILM of every A-scan on the image's own edge, at most
+        /// `ILM_REFINE_ROWS` from where the net (and the interpolation
+        /// between sampled A-scans) put it.
+        refine_ilm: bool,
     },
 }
 
@@ -48,6 +52,7 @@ impl InferenceMode {
         rows_above: 160,
         decimate: 16,
         refine_tip: true,
+        refine_ilm: true,
     };
 }
 
@@ -191,9 +196,19 @@ impl UnetSegmenter {
             self.write_labels(b, &w, lab);
         }
         if self.interpolates() {
+            let refine_ilm = matches!(
+                self.mode,
+                InferenceMode::Realtime {
+                    refine_ilm: true,
+                    ..
+                }
+            );
             for (b, (img, lab)) in bscans.iter().zip(out.iter_mut()).enumerate() {
                 interpolate_layers(&w, &self.tops[b * w.cols..(b + 1) * w.cols], lab);
                 Self::refine_needle(img, &w, lab);
+                if refine_ilm {
+                    refine_ilm_edge(img, lab);
+                }
             }
         }
         self.input = Vec::new();
@@ -310,7 +325,23 @@ impl UnetSegmenter {
                 .iter()
                 .any(|&v| v >= thr)
         };
-        keep_bright_run(&mut pts, d, bright);
+        // The metal is opaque: below its bright band an A-scan through the
+        // needle is dark, in the vitreous and in tissue alike. Past the tip
+        // inside the retina the line runs through tissue as bright as the
+        // needle's threshold, but not shadowed.
+        let shadowed = |c: usize, r: usize| -> bool {
+            let lo = r + BAND + 2;
+            let hi = (lo + 8).min(rows);
+            if lo >= hi {
+                return true;
+            }
+            let a = &img.a_scan(c)[lo..hi];
+            let mean = a.iter().map(|&v| v as u32).sum::<u32>() / a.len() as u32;
+            mean < thr as u32 / 2
+        };
+        // On the needle: bright, and shadowed below.
+        let on_needle = |c: usize, r: usize| bright(c, r) && shadowed(c, r);
+        keep_bright_run(&mut pts, d, on_needle);
         for c in 0..a_scans {
             for v in lab.a_scan_mut(c).iter_mut().filter(|v| **v == needle) {
                 *v = 0;
@@ -365,10 +396,85 @@ impl UnetSegmenter {
                 break;
             }
             let (c, r) = (c as usize, r as usize);
-            if !bright(c, r) {
+            if !on_needle(c, r) {
                 break;
             }
             draw(lab, c, r);
+        }
+    }
+}
+
+/// Farthest the image's edge may move the net's ILM, rows.
+pub const ILM_REFINE_ROWS: usize = 3;
+
+/// Puts each A-scan's ILM top on the image's edge near the net's: on a
+/// 5 A-scan x 5 row box mean, the half-maximum crossing between the
+/// vitreous level above (rows -12..-3) and the peak below (rows 0..8), as
+/// the classical segmenter places its edges; the surface then labels rows
+/// `>= ceil(edge)`, the twin's and the classical segmenter's convention.
+/// Why: the net sees every 16th A-scan, and its logits locate the edge to
+/// a fraction of a row only roughly, so the per-B-scan registration (a
+/// mean over all columns) was noisier than with the classical segmenter
+/// (paper-fig4c RMS 0.39 vs 0.23 um). The net still decides where the ILM
+/// is; the image only says where within `ILM_REFINE_ROWS`. A-scans with
+/// the needle in the window above the edge are left as the net put them.
+fn refine_ilm_edge(img: &BScan, lab: &mut LabelMap) {
+    const ABOVE: usize = 12;
+    const BELOW: usize = 8;
+    const HALF: usize = 2;
+    let (a_scans, rows) = (lab.a_scans(), lab.rows());
+    let ilm = Label::Ilm as u8;
+    let needle = Label::Needle as u8;
+    // Box sums over rows r0..r1 of A-scan c.
+    let mut s = [0u32; 2 * ABOVE + BELOW + 2 * ILM_REFINE_ROWS + 2];
+    for c in 0..a_scans {
+        let Some(r) = lab.top_row(c, Label::Ilm) else {
+            continue;
+        };
+        if r < ABOVE + ILM_REFINE_ROWS + HALF || r + BELOW + ILM_REFINE_ROWS + HALF >= rows {
+            continue;
+        }
+        let r0 = r - ABOVE - ILM_REFINE_ROWS;
+        let r1 = r + BELOW + ILM_REFINE_ROWS;
+        if lab.a_scan(c)[r0..r].contains(&needle) {
+            continue;
+        }
+        let (c0, c1) = (c.saturating_sub(HALF), (c + HALF).min(a_scans - 1));
+        for (k, v) in s.iter_mut().enumerate().take(r1 - r0) {
+            let row = r0 + k;
+            *v = (c0..=c1)
+                .map(|cc| {
+                    img.a_scan(cc)[row - HALF..=row + HALF]
+                        .iter()
+                        .map(|&x| x as u32)
+                        .sum::<u32>()
+                })
+                .sum();
+        }
+        let n = (r1 - r0).min(s.len());
+        let at = |row: usize| s[row - r0] as f64;
+        let bg = (r0..r - 3).map(at).sum::<f64>() / (r - 3 - r0) as f64;
+        let pk = (r..(r + BELOW).min(r0 + n)).map(at).fold(0.0, f64::max);
+        let half = 0.5 * (bg + pk);
+        if pk <= bg {
+            continue;
+        }
+        let lo = r - ILM_REFINE_ROWS;
+        let Some(k) = (lo..(r + ILM_REFINE_ROWS).min(r0 + n - 1))
+            .find(|&k| at(k + 1) >= half && at(k) < half)
+        else {
+            continue;
+        };
+        let f = k as f64 + (half - at(k)) / (at(k + 1) - at(k)).max(1e-6);
+        let new = f.ceil() as usize;
+        if new.abs_diff(r) > ILM_REFINE_ROWS {
+            continue;
+        }
+        let a = lab.a_scan_mut(c);
+        if new > r {
+            a[r..new].fill(0);
+        } else {
+            a[new..r].fill(ilm);
         }
     }
 }
@@ -847,6 +953,69 @@ mod tests {
         let (img, w, mut lab) = needle_scene(0, 8);
         UnetSegmenter::refine_needle(&img, &w, &mut lab);
         assert!(deepest_needle(&lab).is_some());
+    }
+
+    #[test]
+    fn the_ilm_moves_to_the_image_edge_within_its_reach() {
+        use mocomp_core::{Rng, ScanGeometry};
+        use mocomp_twin::render::SurfacesUm;
+        use mocomp_twin::{AnatomySpec, Eye, Renderer};
+        let g = ScanGeometry::default();
+        let mut rng = Rng::new(3);
+        let eye = Eye::draw(&AnatomySpec::default(), &g, &mut rng, 100.0).unwrap();
+        let r = Renderer::new(&g, &eye, 140.0, &mut rng);
+        // A tilted ILM: every sub-row phase occurs along the B-scan.
+        let ilm: Vec<f64> = (0..g.a_scans).map(|c| 800.0 + 0.07 * c as f64).collect();
+        let rpe: Vec<f64> = ilm.iter().map(|z| z + 460.0).collect();
+        let s = SurfacesUm {
+            ilm_um: &ilm,
+            rpe_um: &rpe,
+            needle: None,
+        };
+        let mut img = BScan::zeros(g.a_scans, g.rows);
+        let mut truth = LabelMap::zeros(g.a_scans, g.rows);
+        r.render(
+            &s,
+            &vec![0.0; g.a_scans],
+            &mut rng,
+            Some(&mut img),
+            &mut truth,
+        );
+        // The "net": the truth's ILM 2 rows off, alternately up and down;
+        // one A-scan 6 rows off, beyond the refinement's reach.
+        let mut lab = truth.clone();
+        let shift = |c: usize| -> isize {
+            match c {
+                500 => 6,
+                c if c % 2 == 0 => 2,
+                _ => -2,
+            }
+        };
+        for c in 0..g.a_scans {
+            let t = truth.top_row(c, Label::Ilm).unwrap();
+            let n = (t as isize + shift(c)) as usize;
+            let a = lab.a_scan_mut(c);
+            if n > t {
+                a[t..n].fill(0);
+            } else {
+                a[n..t].fill(Label::Ilm as u8);
+            }
+        }
+        refine_ilm_edge(&img, &mut lab);
+        let err: Vec<f64> = (0..g.a_scans)
+            .filter(|&c| c != 500)
+            .map(|c| {
+                lab.top_row(c, Label::Ilm).unwrap() as f64
+                    - truth.top_row(c, Label::Ilm).unwrap() as f64
+            })
+            .collect();
+        let mean = err.iter().sum::<f64>() / err.len() as f64;
+        let mean_abs = err.iter().map(|e| e.abs()).sum::<f64>() / err.len() as f64;
+        // Off by 2 rows everywhere before; now on the edge up to speckle.
+        assert!(mean.abs() < 0.15, "bias {mean} rows");
+        assert!(mean_abs < 0.6, "mean |error| {mean_abs} rows");
+        let t500 = truth.top_row(500, Label::Ilm).unwrap();
+        assert_eq!(lab.top_row(500, Label::Ilm), Some(t500 + 6));
     }
 
     #[test]

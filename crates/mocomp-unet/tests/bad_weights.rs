@@ -127,6 +127,7 @@ fn bad_real_time_settings_are_rejected() {
             rows_above: 96,
             decimate: 8,
             refine_tip: true,
+            refine_ilm: true,
         },
     )
     .err()
