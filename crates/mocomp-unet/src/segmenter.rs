@@ -292,9 +292,13 @@ impl UnetSegmenter {
     /// Redraws the needle at every A-scan from the decimated labels: the
     /// top surface is interpolated linearly between sampled A-scans, and at
     /// the tip end it is followed along the needle's line, A-scan by A-scan,
-    /// while the image stays as bright as the needle's labelled top (at
-    /// most 1.5 sampling steps): decimation alone leaves the tip up to one
-    /// step (8 A-scans, ~13 rows along a 31 degree needle) short.
+    /// while the image shows the needle (as bright as its labelled top,
+    /// and the metal's shadow below; at most 1.5 sampling steps):
+    /// decimation alone leaves the tip up to one step (8 A-scans, ~13 rows
+    /// along a 31 degree needle) short. Before that, only the samples one
+    /// straight needle explains are kept (`keep_needle_run`), and none
+    /// unless the needle comes into view from above or a side
+    /// (`comes_from_above`).
     fn refine_needle(img: &BScan, w: &Window, lab: &mut LabelMap) {
         const BAND: usize = 8;
         let needle = Label::Needle as u8;
@@ -341,7 +345,7 @@ impl UnetSegmenter {
         };
         // On the needle: bright, and shadowed below.
         let on_needle = |c: usize, r: usize| bright(c, r) && shadowed(c, r);
-        keep_bright_run(&mut pts, d, on_needle);
+        keep_needle_run(&mut pts, d, on_needle);
         for c in 0..a_scans {
             for v in lab.a_scan_mut(c).iter_mut().filter(|v| **v == needle) {
                 *v = 0;
@@ -409,7 +413,7 @@ pub const ILM_REFINE_ROWS: usize = 3;
 
 /// Puts each A-scan's ILM top on the image's edge near the net's: on a
 /// 5 A-scan x 5 row box mean, the half-maximum crossing between the
-/// vitreous level above (rows -12..-3) and the peak below (rows 0..8), as
+/// vitreous level above (rows -15..-3) and the peak below (rows 0..8), as
 /// the classical segmenter places its edges; the surface then labels rows
 /// `>= ceil(edge)`, the twin's and the classical segmenter's convention.
 /// Why: the net sees every 16th A-scan, and its logits locate the edge to
@@ -479,17 +483,22 @@ fn refine_ilm_edge(img: &BScan, lab: &mut LabelMap) {
     }
 }
 
-/// Keeps the needle's sampled tops (ascending columns) that one straight,
-/// bright needle explains: two neighbouring samples (at most `d` A-scans
-/// apart) are one needle only if the image is bright (`bright(col, row)`)
-/// on the line between them in at least half the A-scans in between.
+/// Keeps the needle's sampled tops (ascending columns) that one straight
+/// needle explains: two neighbouring samples (at most `d` A-scans apart)
+/// are one needle only if the image shows the needle (`on_needle(col,
+/// row)`: bright, shadowed below) on the line between them in at least
+/// half the A-scans in between.
 /// Where a link is dark the samples split into runs; the run with the most
 /// samples is kept (on a tie, the one reaching highest: the shaft comes
 /// from above). Why: with the tip near the image's top the net may label a
 /// lone needle sample on the bright ILM at the shadow's edge; joined to the
 /// shaft it became a steep line through the dark vitreous and a tip 100+
 /// rows too deep (paper-fig4a seed 13), which the no-go rule acted on.
-fn keep_bright_run(pts: &mut Vec<(usize, usize)>, d: usize, bright: impl Fn(usize, usize) -> bool) {
+fn keep_needle_run(
+    pts: &mut Vec<(usize, usize)>,
+    d: usize,
+    on_needle: impl Fn(usize, usize) -> bool,
+) {
     let linked = |a: (usize, usize), b: (usize, usize)| -> bool {
         if b.0 - a.0 > d || b.0 - a.0 < 2 {
             return true;
@@ -499,7 +508,7 @@ fn keep_bright_run(pts: &mut Vec<(usize, usize)>, d: usize, bright: impl Fn(usiz
             .filter(|&cc| {
                 let t = (cc - a.0) as f64 / (b.0 - a.0) as f64;
                 let r = (a.1 as f64 + t * (b.1 as f64 - a.1 as f64)).round() as usize;
-                bright(cc, r)
+                on_needle(cc, r)
             })
             .count();
         2 * lit >= inner
