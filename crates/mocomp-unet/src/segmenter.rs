@@ -426,11 +426,12 @@ fn refine_ilm_edge(img: &BScan, lab: &mut LabelMap) {
     const ABOVE: usize = 12;
     const BELOW: usize = 8;
     const HALF: usize = 2;
+    const WIN: usize = ABOVE + BELOW + 2 * ILM_REFINE_ROWS;
     let (a_scans, rows) = (lab.a_scans(), lab.rows());
     let ilm = Label::Ilm as u8;
     let needle = Label::Needle as u8;
-    // Box sums over rows r0..r1 of A-scan c.
-    let mut s = [0u32; 2 * ABOVE + BELOW + 2 * ILM_REFINE_ROWS + 2];
+    // Box sums of A-scan c over the rows r0..r0 + WIN.
+    let mut s = [0u32; WIN];
     for c in 0..a_scans {
         let Some(r) = lab.top_row(c, Label::Ilm) else {
             continue;
@@ -439,12 +440,11 @@ fn refine_ilm_edge(img: &BScan, lab: &mut LabelMap) {
             continue;
         }
         let r0 = r - ABOVE - ILM_REFINE_ROWS;
-        let r1 = r + BELOW + ILM_REFINE_ROWS;
         if lab.a_scan(c)[r0..r].contains(&needle) {
             continue;
         }
         let (c0, c1) = (c.saturating_sub(HALF), (c + HALF).min(a_scans - 1));
-        for (k, v) in s.iter_mut().enumerate().take(r1 - r0) {
+        for (k, v) in s.iter_mut().enumerate() {
             let row = r0 + k;
             *v = (c0..=c1)
                 .map(|cc| {
@@ -455,25 +455,21 @@ fn refine_ilm_edge(img: &BScan, lab: &mut LabelMap) {
                 })
                 .sum();
         }
-        let n = (r1 - r0).min(s.len());
         let at = |row: usize| s[row - r0] as f64;
         let bg = (r0..r - 3).map(at).sum::<f64>() / (r - 3 - r0) as f64;
-        let pk = (r..(r + BELOW).min(r0 + n)).map(at).fold(0.0, f64::max);
-        let half = 0.5 * (bg + pk);
+        let pk = (r..r + BELOW).map(at).fold(0.0, f64::max);
         if pk <= bg {
             continue;
         }
-        let lo = r - ILM_REFINE_ROWS;
-        let Some(k) = (lo..(r + ILM_REFINE_ROWS).min(r0 + n - 1))
-            .find(|&k| at(k + 1) >= half && at(k) < half)
+        let half = 0.5 * (bg + pk);
+        // The edge lies between rows k and k + 1, so the surface's first
+        // row, ceil(edge), is k + 1: within ILM_REFINE_ROWS of r.
+        let Some(k) =
+            (r - ILM_REFINE_ROWS..r + ILM_REFINE_ROWS).find(|&k| at(k + 1) >= half && at(k) < half)
         else {
             continue;
         };
-        let f = k as f64 + (half - at(k)) / (at(k + 1) - at(k)).max(1e-6);
-        let new = f.ceil() as usize;
-        if new.abs_diff(r) > ILM_REFINE_ROWS {
-            continue;
-        }
+        let new = k + 1;
         let a = lab.a_scan_mut(c);
         if new > r {
             a[r..new].fill(0);
