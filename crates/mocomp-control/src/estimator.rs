@@ -68,9 +68,14 @@ pub struct EstimatorParams {
     pub pulse_rate_psd: f64,
     /// Pulse model: white phase-noise PSD, rad^2/s.
     pub pulse_phase_psd: f64,
-    /// Pulse model: random-walk PSD of the waveform's harmonic
-    /// coefficients, um^2/s (beat-to-beat amplitude and shape changes).
-    pub pulse_shape_psd: f64,
+    /// Pulse model: random-walk PSD of the pulse amplitude, um^2/s
+    /// (beat-to-beat stroke changes: the twin's 10 % of ~57 um per beat
+    /// is ~30 um^2/s).
+    pub pulse_amplitude_psd: f64,
+    /// Pulse model: random-walk PSD of the harmonics relative to the
+    /// amplitude, 1/s (the waveform's shape, nearly fixed from beat to
+    /// beat).
+    pub pulse_shape_psd_per_s: f64,
     /// Per-scan forgetting factor of the models' prediction scores.
     pub score_forgetting: f64,
     /// Horizon over which the models' predictions are scored, s.
@@ -116,7 +121,13 @@ impl Default for EstimatorParams {
             series_offset_psd: 2000.0,
             pulse_rate_psd: 0.3,
             pulse_phase_psd: 1e-4,
-            pulse_shape_psd: 1.0,
+            // Session 9: one amplitude scales the whole waveform (until
+            // then each harmonic had its own absolute random walk at
+            // 1 um^2/s, and a stronger beat had to be learnt in five
+            // states; 0.2 s-ahead error on physio-seated seeds 1-3:
+            // 8.7 / 9.6 / 7.7 um -> 7.1 / 6.8 / 7.1).
+            pulse_amplitude_psd: 30.0,
+            pulse_shape_psd_per_s: 1e-5,
             score_forgetting: 0.95,
             score_horizon_s: 0.15,
             meas_sd_um: 0.5,
@@ -159,7 +170,18 @@ impl EstimatorParams {
         )?;
         check("estimator.pulse_rate_psd", self.pulse_rate_psd, 0.0, 1e4)?;
         check("estimator.pulse_phase_psd", self.pulse_phase_psd, 0.0, 1e4)?;
-        check("estimator.pulse_shape_psd", self.pulse_shape_psd, 0.0, 1e9)?;
+        check(
+            "estimator.pulse_amplitude_psd",
+            self.pulse_amplitude_psd,
+            0.0,
+            1e9,
+        )?;
+        check(
+            "estimator.pulse_shape_psd_per_s",
+            self.pulse_shape_psd_per_s,
+            0.0,
+            1e3,
+        )?;
         check(
             "estimator.score_forgetting",
             self.score_forgetting,
@@ -192,9 +214,11 @@ enum Kind {
     Series,
     /// `[o, o', phi, w, A, c2, s2, c3, s3]`: offset with velocity plus a
     /// pulse of learnt shape at a tracked phase and rate (extended Kalman):
-    /// `r = o + A sin phi + sum_k (c_k cos k phi + s_k sin k phi)`, k = 2, 3.
-    /// One phase drives every harmonic, so a beat that comes early or late
-    /// is one state to correct, not six.
+    /// `r = o + A (sin phi + sum_k (c_k cos k phi + s_k sin k phi))`,
+    /// k = 2, 3 (`c_k`, `s_k` relative to `A`). One phase drives every
+    /// harmonic, so a beat that comes early or late is one state to
+    /// correct, not six; one amplitude scales them all, so a stronger beat
+    /// is one state too.
     Pulse,
 }
 
@@ -211,6 +235,9 @@ struct Model {
     qr: f64,
     qp: f64,
     qb: f64,
+    /// Pulse: amplitude random-walk PSD (um^2/s); `q` is then the PSD of
+    /// the harmonics relative to it (1/s).
+    qa: f64,
 }
 
 impl Model {
@@ -231,8 +258,9 @@ impl Model {
         let (s1, c1) = phi.sin_cos();
         let (s2, c2) = (2.0 * phi).sin_cos();
         let (s3, c3) = (3.0 * phi).sin_cos();
-        let v = x[4] * s1 + x[5] * c2 + x[6] * s2 + x[7] * c3 + x[8] * s3;
-        let d = x[4] * c1 + 2.0 * (x[6] * c2 - x[5] * s2) + 3.0 * (x[8] * c3 - x[7] * s3);
+        let a = x[4];
+        let v = a * (s1 + x[5] * c2 + x[6] * s2 + x[7] * c3 + x[8] * s3);
+        let d = a * (c1 + 2.0 * (x[6] * c2 - x[5] * s2) + 3.0 * (x[8] * c3 - x[7] * s3));
         (v, d)
     }
     /// Displacement of the retina in state `x`.
@@ -260,13 +288,14 @@ impl Model {
         let mut c = [0.0; N];
         c[0] = 1.0;
         c[2] = Self::pulse_wave(x).1;
-        c[4] = phi.sin();
         let (s2, c2) = (2.0 * phi).sin_cos();
         let (s3, c3) = (3.0 * phi).sin_cos();
-        c[5] = c2;
-        c[6] = s2;
-        c[7] = c3;
-        c[8] = s3;
+        let a = x[4];
+        c[4] = phi.sin() + x[5] * c2 + x[6] * s2 + x[7] * c3 + x[8] * s3;
+        c[5] = a * c2;
+        c[6] = a * s2;
+        c[7] = a * c3;
+        c[8] = a * s3;
         c
     }
     /// Predicted sample of B-scan `b` in state `x`.
@@ -370,7 +399,8 @@ impl ProcessModel<N> for Model {
                 m[2][3] = qr * dt * dt / 2.0;
                 m[3][2] = m[2][3];
                 m[3][3] = qr * dt;
-                for (i, row) in m.iter_mut().enumerate().take(CORE).skip(4) {
+                m[4][4] = self.qa * dt;
+                for (i, row) in m.iter_mut().enumerate().take(CORE).skip(5) {
                     row[i] = q * dt;
                 }
             }
@@ -447,6 +477,7 @@ impl RetinaEstimator {
                         qr: 0.0,
                         qp: 0.0,
                         qb: p.offset_psd,
+                        qa: 0.0,
                     }
                 } else if i < PULSE {
                     Model {
@@ -457,16 +488,18 @@ impl RetinaEstimator {
                         qr: 0.0,
                         qp: 0.0,
                         qb: p.offset_psd,
+                        qa: 0.0,
                     }
                 } else {
                     Model {
                         kind: Kind::Pulse,
                         w: 0.0,
-                        q: p.pulse_shape_psd,
+                        q: p.pulse_shape_psd_per_s,
                         qo: p.series_offset_psd,
                         qr: p.pulse_rate_psd,
                         qp: p.pulse_phase_psd,
                         qb: p.offset_psd,
+                        qa: p.pulse_amplitude_psd,
                     }
                 }
             }),
@@ -618,11 +651,12 @@ impl RetinaEstimator {
         let mut x = src.x;
         x[2] = phi;
         x[3] = w;
-        x[4] = p1.hypot(q1);
+        let a = p1.hypot(q1);
+        x[4] = a;
         for k in 2..=3 {
             let (p, q) = (src.x[2 * k], src.x[2 * k + 1]);
             let d = q.atan2(p) - k as f64 * phi;
-            let r = p.hypot(q);
+            let r = p.hypot(q) / a.max(1e-6);
             x[2 * k + 1] = r * d.cos();
             x[2 * k + 2] = -r * d.sin();
         }
@@ -637,8 +671,9 @@ impl RetinaEstimator {
         }
         pm[2][2] = 0.1f64.powi(2);
         pm[3][3] = (0.03 * w).powi(2);
-        for (i, row) in pm.iter_mut().enumerate().take(CORE).skip(4) {
-            row[i] = 3.0f64.powi(2);
+        pm[4][4] = 3.0f64.powi(2);
+        for (i, row) in pm.iter_mut().enumerate().take(CORE).skip(5) {
+            row[i] = (3.0 / a.max(1e-6)).powi(2);
         }
         kfs[PULSE] = Kalman { x, p: pm };
         self.score[PULSE] = self.score[s];

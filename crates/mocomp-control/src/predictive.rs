@@ -472,9 +472,12 @@ impl PredictiveController {
         if self.planning() {
             // Plan on the command period's grid only: a scan arriving
             // between two commands keeps the last one (a fresh plan for a
-            // full step would break the acceleration limit).
+            // full step would break the acceleration limit). It does not
+            // restart the period: until session 9 it did, so the tick
+            // after such a scan kept the command too, and every scan
+            // froze the plan for a whole extra period (30 -> 21.5 um max
+            // on a strictly periodic seated pulse, seed 1).
             if dt < 0.75 * self.p.command_period_s && self.last_t_s.is_finite() {
-                self.last_t_s = now_s;
                 return TipVelocity {
                     vx_mm_per_s: 0.0,
                     vz_mm_per_s: self.last_cmd_um_per_s / UM_PER_MM,

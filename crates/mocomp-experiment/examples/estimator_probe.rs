@@ -67,7 +67,8 @@ fn main() {
     for (var, field) in [
         ("PULSE_RATE", &mut p.pulse_rate_psd),
         ("PULSE_PHASE", &mut p.pulse_phase_psd),
-        ("PULSE_SHAPE", &mut p.pulse_shape_psd),
+        ("PULSE_AMPLITUDE", &mut p.pulse_amplitude_psd),
+        ("PULSE_SHAPE", &mut p.pulse_shape_psd_per_s),
     ] {
         if let Some(v) = std::env::var(var).ok().and_then(|s| s.parse().ok()) {
             *field = v;
