@@ -220,6 +220,11 @@ struct DepthFix {
     ilm_median_um: Option<f64>,
 }
 
+/// Longest stretch of unchanged commands the acceleration limit counts
+/// towards the next change (two command periods of the predictive
+/// controller).
+pub const ACCEL_WINDOW_S: f64 = 0.02;
+
 /// The supervisor (see the module docs).
 #[derive(Debug, Clone)]
 pub struct Supervisor {
@@ -229,6 +234,8 @@ pub struct Supervisor {
     fix: Option<DepthFix>,
     last_cmd: TipVelocity,
     last_t_s: f64,
+    /// When the command last changed value.
+    last_change_t_s: f64,
     retract_from_z_um: Option<f64>,
     active: u8,
     counts: [u64; 8],
@@ -252,6 +259,7 @@ impl Supervisor {
             fix: None,
             last_cmd: TipVelocity::ZERO,
             last_t_s: f64::NAN,
+            last_change_t_s: f64::NAN,
             retract_from_z_um: None,
             active: 0,
             counts: [0; 8],
@@ -443,8 +451,18 @@ impl Supervisor {
             v.vz_mm_per_s = v.vz_mm_per_s.clamp(-vmax, vmax);
             v.vx_mm_per_s = v.vx_mm_per_s.clamp(-vmax, vmax);
         }
-        if dt > 0.0 {
-            let dv = self.p.accel_max_mm_per_s2 * dt;
+        // A command re-sent unchanged does not restart the acceleration
+        // budget's clock (a scan between two controller ticks re-sends
+        // the last command; the tick after it would otherwise be clipped,
+        // 208 times in physio-seated seed 15, session 9). It accumulates
+        // over at most `ACCEL_WINDOW_S`, so a long hold licenses no step.
+        let dt_acc = if self.last_change_t_s.is_finite() {
+            dt.max((now_s - self.last_change_t_s).clamp(0.0, ACCEL_WINDOW_S))
+        } else {
+            dt
+        };
+        if dt_acc > 0.0 {
+            let dv = self.p.accel_max_mm_per_s2 * dt_acc;
             let (lz, lx) = (self.last_cmd.vz_mm_per_s, self.last_cmd.vx_mm_per_s);
             // Never slow a stop or a retraction: safety rules win.
             let safety = fired
@@ -471,6 +489,9 @@ impl Supervisor {
             }
         }
         self.active = fired;
+        if v != self.last_cmd || !self.last_change_t_s.is_finite() {
+            self.last_change_t_s = now_s;
+        }
         self.last_cmd = v;
         self.last_t_s = now_s;
         (v, fired)
@@ -592,6 +613,34 @@ mod tests {
             ..Default::default()
         };
         assert!(Supervisor::new(bad, 0.0).is_err());
+    }
+
+    #[test]
+    fn an_unchanged_resend_does_not_restart_the_acceleration_clock() {
+        let step = TipVelocity {
+            vx_mm_per_s: 0.0,
+            vz_mm_per_s: 0.05,
+        };
+        let mut s = Supervisor::new(SupervisorParams::default(), 0.0).unwrap();
+        s.on_scan(0.0, &scan(0.0, 3000, None), robot(0.0, 0.0));
+        assert_eq!(s.filter(0.0, TipVelocity::ZERO, robot(0.0, 0.0)).1, 0);
+        // A scan 5 ms later re-sends zero; the tick 10 ms after the last
+        // change may change the command by 6 mm/s^2 x 10 ms = 0.06 mm/s.
+        assert_eq!(s.filter(0.005, TipVelocity::ZERO, robot(0.005, 0.0)).1, 0);
+        assert_eq!(s.filter(0.01, step, robot(0.01, 0.0)), (step, 0));
+        // After a long hold only the window counts: 6 x 0.02 = 0.12 mm/s.
+        let big = TipVelocity {
+            vx_mm_per_s: 0.0,
+            vz_mm_per_s: 1.0,
+        };
+        for k in 1..=10 {
+            let t = 0.01 + 0.1 * k as f64;
+            s.on_scan(t, &scan(t, 3000, None), robot(t, 0.0));
+            s.filter(t, step, robot(t, 0.0));
+        }
+        let (v, f) = s.filter(1.02, big, robot(1.02, 0.0));
+        assert!(Supervisor::reasons(f).any(|r| r == Reason::AccelLimit));
+        assert!((v.vz_mm_per_s - (0.05 + 6.0 * 0.02)).abs() < 1e-9, "{v:?}");
     }
 
     #[test]

@@ -2,6 +2,8 @@
 //! (oracle labels, robot still): prediction error against the twin's truth,
 //! and the estimator's cost per scan.
 //! `cargo run --release -p mocomp-experiment --example estimator_probe -- physio-seated`
+//! (`CLASSICAL=1`: the classical segmenter on rendered B-scans instead of
+//! oracle labels; `SEED`, and the estimator's PSDs, override the defaults).
 use mocomp_control::{
     Controller, EstimatorParams, PredictiveController, PredictiveParams, RetinaEstimator,
 };
@@ -28,13 +30,18 @@ fn main() {
         .and_then(|s| s.parse().ok())
         .unwrap_or(1);
     let motion = Motion::new(&cfg.motion, seed, 40.0).unwrap();
-    let mut twin = Twin::new(&cfg.twin, motion, seed, false).unwrap();
+    let classical = std::env::var("CLASSICAL").is_ok();
+    let mut twin = Twin::new(&cfg.twin, motion, seed, classical).unwrap();
     twin.place_tip_above_ilm(300.0);
     let mut scan = B5Scan::allocate(&g, true);
     let mut labels: Vec<LabelMap> = (0..g.n_bscans)
         .map(|_| LabelMap::zeros(g.a_scans, g.rows))
         .collect();
-    let mut seg = OracleSegmenter::new(0.0, 1);
+    let mut seg: Box<dyn Segmenter> = if classical {
+        Box::new(mocomp_perception::ClassicalSegmenter::default())
+    } else {
+        Box::new(OracleSegmenter::new(0.0, 1))
+    };
     let mut surf = Surfaces::new(g.n_bscans, g.a_scans);
     let mut an = SurfaceAnalyzer::new(&g, 1);
     let mut p = EstimatorParams::default();
@@ -65,6 +72,7 @@ fn main() {
         p.score_horizon_s = h;
     }
     for (var, field) in [
+        ("MEAS_SD", &mut p.meas_sd_um),
         ("PULSE_RATE", &mut p.pulse_rate_psd),
         ("PULSE_PHASE", &mut p.pulse_phase_psd),
         ("PULSE_AMPLITUDE", &mut p.pulse_amplitude_psd),

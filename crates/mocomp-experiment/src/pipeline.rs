@@ -155,6 +155,32 @@ fn with_feedforward(v: TipVelocity, enabled: bool, c: &dyn Controller, t: f64) -
     }
 }
 
+/// Longest wait for a turning point after the warm-up before
+/// compensation engages anyway.
+const ENGAGE_MAX_S: f64 = 6.0;
+
+/// The warm-up and engagement rule of `cfg`'s task.
+fn warmup_of(cfg: &ExperimentConfig) -> (f64, Engage) {
+    match &cfg.task {
+        TaskConfig::HoldDistance {
+            warmup_s, engage, ..
+        } => (*warmup_s, *engage),
+        TaskConfig::Injection { .. } => (0.0, Engage::Immediately),
+    }
+}
+
+/// Longest time before compensation engages (warm-up plus the longest
+/// wait for a turning point): a trial lasts at most this plus its length.
+pub fn max_warmup_s(cfg: &ExperimentConfig) -> f64 {
+    let (warmup_s, engage) = warmup_of(cfg);
+    warmup_s
+        + if warmup_s > 0.0 && engage == Engage::AtTurningPoint {
+            ENGAGE_MAX_S
+        } else {
+            0.0
+        }
+}
+
 impl CommandLoop {
     /// The loop of `cfg`'s task around `controller`; `insertion` is required
     /// for an injection task.
@@ -163,12 +189,7 @@ impl CommandLoop {
         controller: Box<dyn Controller>,
         insertion: Option<InsertionController>,
     ) -> Result<Self, ExperimentError> {
-        let (warmup_s, engage) = match &cfg.task {
-            TaskConfig::HoldDistance {
-                warmup_s, engage, ..
-            } => (*warmup_s, *engage),
-            TaskConfig::Injection { .. } => (0.0, Engage::Immediately),
-        };
+        let (warmup_s, engage) = warmup_of(cfg);
         let (timeout_s, inject_len_s) = match &cfg.task {
             TaskConfig::Injection {
                 insertion_timeout_s,
@@ -215,11 +236,7 @@ impl CommandLoop {
             prev_fired: 0,
             warmup_s,
             engage,
-            engage_max_s: if warmup_s > 0.0 && engage == Engage::AtTurningPoint {
-                6.0
-            } else {
-                0.0
-            },
+            engage_max_s: max_warmup_s(cfg) - warmup_s,
             engage_prev_ilm: None,
             engage_prev_t_s: f64::NEG_INFINITY,
             engage_last_delta: 0.0,

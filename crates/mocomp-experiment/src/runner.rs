@@ -7,7 +7,7 @@ use crate::config::{ControllerConfig, ExperimentConfig, FaultConfig, SegmenterCo
 use crate::metrics::{lag_and_gain, max_and_rms, period_stats, Metrics};
 pub use crate::pipeline::Phase;
 use crate::pipeline::{
-    CommandLoop, Fired, LoopEvent, LoopObserver, NoObserver, Perception, TrialStart,
+    max_warmup_s, CommandLoop, Fired, LoopEvent, LoopObserver, NoObserver, Perception, TrialStart,
 };
 use crate::ExperimentError;
 use mocomp_control::{
@@ -185,7 +185,10 @@ pub fn trial_controller(
     seed: u64,
 ) -> Result<Box<dyn Controller>, ExperimentError> {
     let (_, max_len_s) = trials_and_length(cfg);
-    let motion = Motion::new(&cfg.motion, seed, max_len_s + 1.0)
+    // The motion covers the whole trial, warm-up included (until session
+    // 9 it covered the trial's length plus 3 s, and the retina froze in
+    // the last seconds of runs that engaged late).
+    let motion = Motion::new(&cfg.motion, seed, max_len_s + max_warmup_s(cfg) + 1.0)
         .map_err(|e| ExperimentError::Config(e.to_string()))?;
     make_controller(&cfg.controller, &motion, cfg.duration_s.max(max_len_s))
 }
@@ -455,7 +458,10 @@ fn run_trial(
     observer: &mut dyn LoopObserver,
     progress: &mut dyn FnMut(f64),
 ) -> Result<Option<TrialOutcome>, ExperimentError> {
-    let motion = Motion::new(&cfg.motion, seed, max_len_s + 1.0)
+    // The motion covers the whole trial, warm-up included (until session
+    // 9 it covered the trial's length plus 3 s, and the retina froze in
+    // the last seconds of runs that engaged late).
+    let motion = Motion::new(&cfg.motion, seed, max_len_s + max_warmup_s(cfg) + 1.0)
         .map_err(|e| ExperimentError::Config(e.to_string()))?;
     let controller = make_controller(&cfg.controller, &motion, cfg.duration_s.max(max_len_s))?;
     let segmenter = segmenters.make(&cfg.segmenter, seed)?;

@@ -234,8 +234,10 @@ impl Motion {
                     *amplitude_cv,
                     breath_wave,
                 );
+                // Its own stream: the heartbeat does not depend on how
+                // many breaths the table holds (its length).
                 let heart = quasi_periodic(
-                    &mut rng,
+                    &mut Rng::derive(seed, "motion-heart"),
                     n,
                     total * heart_share,
                     *heart_period_s,
