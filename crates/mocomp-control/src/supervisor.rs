@@ -221,9 +221,12 @@ struct DepthFix {
 }
 
 /// Longest stretch of unchanged commands the acceleration limit counts
-/// towards the next change (two command periods of the predictive
-/// controller).
-pub const ACCEL_WINDOW_S: f64 = 0.02;
+/// towards the next change: one command period of the predictive
+/// controller, so commands sent at that period are limited as before and
+/// only re-sends in between stop counting (20 ms let commands after a held
+/// zero jump twice as far; 3 more injections into the vitreous in the
+/// fault campaign, seeds 13-15).
+pub const ACCEL_WINDOW_S: f64 = 0.01;
 
 /// The supervisor (see the module docs).
 #[derive(Debug, Clone)]
@@ -628,7 +631,7 @@ mod tests {
         // change may change the command by 6 mm/s^2 x 10 ms = 0.06 mm/s.
         assert_eq!(s.filter(0.005, TipVelocity::ZERO, robot(0.005, 0.0)).1, 0);
         assert_eq!(s.filter(0.01, step, robot(0.01, 0.0)), (step, 0));
-        // After a long hold only the window counts: 6 x 0.02 = 0.12 mm/s.
+        // After a long hold only the window counts: 6 x 0.01 = 0.06 mm/s.
         let big = TipVelocity {
             vx_mm_per_s: 0.0,
             vz_mm_per_s: 1.0,
@@ -640,7 +643,7 @@ mod tests {
         }
         let (v, f) = s.filter(1.02, big, robot(1.02, 0.0));
         assert!(Supervisor::reasons(f).any(|r| r == Reason::AccelLimit));
-        assert!((v.vz_mm_per_s - (0.05 + 6.0 * 0.02)).abs() < 1e-9, "{v:?}");
+        assert!((v.vz_mm_per_s - (0.05 + 6.0 * 0.01)).abs() < 1e-9, "{v:?}");
     }
 
     #[test]
