@@ -125,7 +125,7 @@ impl Default for EstimatorParams {
             // then each harmonic had its own absolute random walk at
             // 1 um^2/s, and a stronger beat had to be learnt in five
             // states; 0.2 s-ahead error on physio-seated seeds 1-3:
-            // 8.7 / 9.6 / 7.7 um -> 7.1 / 6.8 / 7.1).
+            // 8.7 / 9.6 / 7.7 um -> 7.2 / 6.8 / 7.1).
             pulse_amplitude_psd: 30.0,
             pulse_shape_psd_per_s: 1e-5,
             score_forgetting: 0.95,
@@ -1107,6 +1107,30 @@ mod tests {
         );
         assert!(
             e < 6.0,
+            "0.1 s-ahead change error {e:.2} um RMS (holding: {h:.2})"
+        );
+    }
+
+    /// A pulse whose amplitude changes from beat to beat (10 % SD, blended
+    /// across each beat so it stays continuous) at a steady rate: one
+    /// amplitude scales the whole waveform, so the change over the next
+    /// 0.1 s stays within 2.5 um RMS (measured 1.85; 3.07 with each
+    /// harmonic's own amplitude, as until session 9; holding: 27.9).
+    #[test]
+    fn tracks_a_pulse_whose_amplitude_varies_from_beat_to_beat() {
+        let mut rng = Rng::new(12);
+        let amps: Vec<f64> = (0..50).map(|_| 60.0 * (1.0 + 0.1 * rng.normal())).collect();
+        let wave = move |t: f64| {
+            let (i, f) = ((t / 0.95) as usize, (t / 0.95).fract());
+            let a = amps[i] + (amps[i + 1] - amps[i]) * f;
+            let ph = std::f64::consts::TAU * f;
+            a * (0.8 * ph.sin() + 0.3 * (2.0 * ph - 0.6).sin() + 0.12 * (3.0 * ph - 1.2).sin())
+        };
+        let (e, h, pulse) = pulse_run(&wave, 38.0, &mut rng);
+        assert!(h > 25.0, "the test signal moves: {h}");
+        assert!(pulse > 0.5, "pulse model in use {pulse:.2} of the time");
+        assert!(
+            e < 2.5,
             "0.1 s-ahead change error {e:.2} um RMS (holding: {h:.2})"
         );
     }
