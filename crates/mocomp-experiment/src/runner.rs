@@ -179,17 +179,25 @@ pub fn trials_and_length(cfg: &ExperimentConfig) -> (usize, f64) {
     }
 }
 
+/// The retina's motion for one trial. It covers the whole trial, warm-up
+/// included (until session 9 it covered the trial's length plus 3 s, and
+/// the retina froze in the last seconds of runs that engaged late).
+fn trial_motion(
+    cfg: &ExperimentConfig,
+    seed: u64,
+    max_len_s: f64,
+) -> Result<Motion, ExperimentError> {
+    Motion::new(&cfg.motion, seed, max_len_s + max_warmup_s(cfg) + 1.0)
+        .map_err(|e| ExperimentError::Config(e.to_string()))
+}
+
 /// The controller of one trial, as the runner builds it.
 pub fn trial_controller(
     cfg: &ExperimentConfig,
     seed: u64,
 ) -> Result<Box<dyn Controller>, ExperimentError> {
     let (_, max_len_s) = trials_and_length(cfg);
-    // The motion covers the whole trial, warm-up included (until session
-    // 9 it covered the trial's length plus 3 s, and the retina froze in
-    // the last seconds of runs that engaged late).
-    let motion = Motion::new(&cfg.motion, seed, max_len_s + max_warmup_s(cfg) + 1.0)
-        .map_err(|e| ExperimentError::Config(e.to_string()))?;
+    let motion = trial_motion(cfg, seed, max_len_s)?;
     make_controller(&cfg.controller, &motion, cfg.duration_s.max(max_len_s))
 }
 
@@ -458,11 +466,7 @@ fn run_trial(
     observer: &mut dyn LoopObserver,
     progress: &mut dyn FnMut(f64),
 ) -> Result<Option<TrialOutcome>, ExperimentError> {
-    // The motion covers the whole trial, warm-up included (until session
-    // 9 it covered the trial's length plus 3 s, and the retina froze in
-    // the last seconds of runs that engaged late).
-    let motion = Motion::new(&cfg.motion, seed, max_len_s + max_warmup_s(cfg) + 1.0)
-        .map_err(|e| ExperimentError::Config(e.to_string()))?;
+    let motion = trial_motion(cfg, seed, max_len_s)?;
     let controller = make_controller(&cfg.controller, &motion, cfg.duration_s.max(max_len_s))?;
     let segmenter = segmenters.make(&cfg.segmenter, seed)?;
     let mut twin = Twin::new(&cfg.twin, motion, seed, segmenter.needs_pixels())
