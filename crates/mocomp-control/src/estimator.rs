@@ -446,6 +446,8 @@ pub struct RetinaEstimator {
     /// model was seeded.
     scans: u32,
     pulse_age: u32,
+    /// Scans since the model in use last changed.
+    best_for: u32,
     /// Scans that scored the bank since the last (re-)initialisation.
     scored: u32,
     /// Scans folded in since construction (never reset).
@@ -512,6 +514,7 @@ impl RetinaEstimator {
             pulse_active: false,
             scans: 0,
             pulse_age: 0,
+            best_for: 0,
             scored: 0,
             updates: 0,
             before_last: None,
@@ -531,6 +534,7 @@ impl RetinaEstimator {
         self.score_at_s = None;
         self.score = Self::fresh_scores();
         self.best = 0;
+        self.best_for = 0;
         self.t_s = f64::NAN;
         self.rejected_scans = 0;
         self.pulse_active = false;
@@ -824,9 +828,15 @@ impl RetinaEstimator {
             self.score_at_s = Some(self.t_s + self.p.score_horizon_s);
         }
         // The model with the best recent prediction record predicts.
-        self.best = (0..MODELS)
+        let best = (0..MODELS)
             .min_by(|&a, &b| self.score[a].total_cmp(&self.score[b]))
             .unwrap_or(0);
+        self.best_for = if best == self.best {
+            self.best_for.saturating_add(1)
+        } else {
+            0
+        };
+        self.best = best;
         if u.accepted == 0 && u.rejected > 0 {
             self.rejected_scans += 1;
         } else if u.accepted > 0 {
@@ -951,6 +961,12 @@ impl RetinaEstimator {
             *o = m.pos_at(&x);
         }
         true
+    }
+
+    /// Scans since the model in use last changed (0: it changed on the
+    /// last scan).
+    pub fn model_in_use_for(&self) -> u32 {
+        self.best_for
     }
 
     /// Scans folded in so far (a change means a new scan).

@@ -72,11 +72,12 @@ pub trait Controller: Send {
     fn retina_prediction_um(&self, _now_s: f64) -> Option<f64> {
         None
     }
-    /// Whether the controller is ready to engage (e.g. its motion model has
-    /// locked on); compensation engages at the first turning point after
-    /// the warm-up at which every condition holds.
-    fn ready(&self) -> bool {
-        true
+    /// Whether compensation may engage at `now_s` (asked at each scan after
+    /// the warm-up); `turning_point`: the measured median ILM just reversed
+    /// its direction. By default at such a turning point, as a surgeon
+    /// engages at end-expiration (no catch-up transient).
+    fn ready(&self, _now_s: f64, turning_point: bool) -> bool {
+        turning_point
     }
     /// The command actually sent to the robot (after the supervisor), so
     /// that dead reckoning uses what the robot was told.

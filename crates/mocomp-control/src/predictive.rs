@@ -85,6 +85,18 @@ pub struct PredictiveParams {
     pub plan_trust_s: f64,
     /// Planner: cost of a full-acceleration step, um^2 (smoothness).
     pub plan_accel_cost_um2: f64,
+    /// Engage where the predicted retinal speed stays at most the motion's
+    /// mean speed for this long, s (0: at a measured turning point, as the
+    /// paper's controller). The measured turning point comes a scan late;
+    /// on a heartbeat the stroke after it is then already under way and a
+    /// still robot cannot catch it (physio-seated, session 9: 7 of 20
+    /// seeds had their max error within 1 s of engaging).
+    pub engage_quiet_s: f64,
+    /// Engage only once the estimator has predicted with the same model
+    /// for this many scans: while the bank still hands over from model to
+    /// model its predictions jump (physio-seated seed 11 engaged among
+    /// such handovers and chased a 100 um beat that never came).
+    pub engage_settled_scans: u32,
 }
 
 impl Default for PredictiveParams {
@@ -110,6 +122,8 @@ impl Default for PredictiveParams {
             robot_tau_s: 0.03,
             plan_trust_s: 0.2,
             plan_accel_cost_um2: 0.1,
+            engage_quiet_s: 0.15,
+            engage_settled_scans: 5,
         }
     }
 }
@@ -168,6 +182,13 @@ impl PredictiveParams {
         check("controller.robot_latency_s", self.robot_latency_s, 0.0, 0.2)?;
         check("controller.robot_tau_s", self.robot_tau_s, 1e-3, 1.0)?;
         check("controller.plan_trust_s", self.plan_trust_s, 0.01, 10.0)?;
+        check("controller.engage_quiet_s", self.engage_quiet_s, 0.0, 1.0)?;
+        check(
+            "controller.engage_settled_scans",
+            self.engage_settled_scans as f64,
+            0.0,
+            1000.0,
+        )?;
         check(
             "controller.plan_accel_cost_um2",
             self.plan_accel_cost_um2,
@@ -223,6 +244,9 @@ pub struct PredictiveController {
     /// (`anchor`); the anchor refers to that instant, not to the first
     /// command after it (up to a command period later: ~5 um of heartbeat).
     anchor_at: Option<(f64, Option<f64>)>,
+    /// Sum and count of the estimated retinal speed at each scan since the
+    /// estimator was ready: the motion's mean speed (um/s).
+    speed_sum: (f64, f64),
 }
 
 /// Half-width of the window of the next scan's samples around the
@@ -260,6 +284,7 @@ impl PredictiveController {
             still_um: (0.0, 0.0, f64::NEG_INFINITY),
             anchor_refine: None,
             anchor_at: None,
+            speed_sum: (0.0, 0.0),
         })
     }
 
@@ -378,6 +403,24 @@ impl PredictiveController {
         ) {
             *k += e;
         }
+    }
+
+    /// Whether the predicted retinal speed stays at most the motion's mean
+    /// speed over the next `engage_quiet_s` (see that parameter).
+    fn quiet_ahead(&self, now_s: f64) -> bool {
+        let window = self.p.engage_quiet_s;
+        let (sum, n) = self.speed_sum;
+        if window <= 0.0 || n < 1.0 {
+            return true;
+        }
+        let mean = sum / n;
+        let steps = (window / self.p.command_period_s).ceil() as usize;
+        (0..=steps).all(|k| {
+            let t = now_s + window * k as f64 / steps.max(1) as f64;
+            self.est
+                .predict(t)
+                .is_some_and(|(_, v)| v.is_finite() && v.abs() <= mean)
+        })
     }
 
     /// The tip depth for the anchor: the mean encoder reading if the robot
@@ -588,8 +631,18 @@ impl Controller for PredictiveController {
         self.command(now_s, robot)
     }
 
-    fn ready(&self) -> bool {
+    /// Not at the measured turning point, which comes a scan late (on a
+    /// heartbeat the next stroke is then under way): where the prediction
+    /// says the retina stays slow, once the estimator has locked on and
+    /// settled.
+    fn ready(&self, now_s: f64, turning_point: bool) -> bool {
         self.est.is_locked()
+            && self.est.model_in_use_for() >= self.p.engage_settled_scans
+            && if self.p.engage_quiet_s > 0.0 {
+                self.quiet_ahead(now_s)
+            } else {
+                turning_point
+            }
     }
 
     fn observe(&mut self, _now_s: f64, m: &ScanMeasurement, robot: Option<TipPosition>) {
@@ -598,6 +651,14 @@ impl Controller for PredictiveController {
         }
         self.est.update(&m.retina);
         self.refine_anchor();
+        if self.est.is_ready() {
+            if let Some((_, v)) = self.est.predict(self.est.time_s()) {
+                if v.is_finite() {
+                    self.speed_sum.0 += v.abs();
+                    self.speed_sum.1 += 1.0;
+                }
+            }
+        }
     }
 
     fn on_tick(&mut self, now_s: f64, robot: Option<TipPosition>) -> Option<TipVelocity> {
@@ -652,6 +713,7 @@ impl Controller for PredictiveController {
         self.still_um = (0.0, 0.0, f64::NEG_INFINITY);
         self.anchor_refine = None;
         self.anchor_at = None;
+        self.speed_sum = (0.0, 0.0);
     }
 }
 
@@ -731,5 +793,58 @@ mod tests {
             "anchor RMS {rms:.2} um (naive {naive_rms:.2})"
         );
         assert!(worst < 0.5, "anchor off by {worst:.2} um");
+    }
+
+    /// The predictive controller engages where it predicts the retina slow,
+    /// not at the measured turning point (a scan late: on a heartbeat the
+    /// next stroke is then under way): on a 100 um / 1 s sinusoid, ready
+    /// 0.05 s before its top without a measured reversal, not ready as it
+    /// crosses the middle at full speed even with one; with the check off
+    /// (`engage_quiet_s` 0), the measured reversal decides. Never before
+    /// the estimator's model in use has settled.
+    #[test]
+    fn engages_only_where_the_predicted_motion_is_slow() {
+        let period = 1.0;
+        let f = |t: f64| 100.0 * (std::f64::consts::TAU * t / period).sin();
+        for quiet in [0.15, 0.0] {
+            let mut rng = Rng::new(3);
+            let mut c = PredictiveController::new(PredictiveParams {
+                engage_quiet_s: quiet,
+                ..Default::default()
+            })
+            .unwrap();
+            let mut t0 = 0.0;
+            while t0 < 6.0 {
+                let m = scan(t0, &f, &mut rng);
+                c.observe(t0 + 0.115, &m, None);
+                t0 += 0.11;
+            }
+            assert!(c.est.is_locked(), "locked on the sinusoid");
+            // Next top of the sinusoid after the last scan, and the zero
+            // crossing (full speed) a quarter period later.
+            let top = ((t0 / period).floor() + 1.25) * period;
+            let fast = top + 0.25 * period;
+            // Told that the measured ILM did not reverse before the top,
+            // and that it did before the zero crossing.
+            assert_eq!(
+                c.ready(top - 0.05, false),
+                quiet > 0.0,
+                "quiet {quiet}: slow ahead of the top"
+            );
+            assert_eq!(
+                c.ready(fast - 0.05, true),
+                quiet == 0.0,
+                "quiet {quiet}: full speed at the zero crossing"
+            );
+            // Not before the estimator has kept its model for the scans
+            // asked for.
+            let settled = c.est.model_in_use_for();
+            assert!(settled >= 5, "model in use for {settled} scans");
+            c.p.engage_settled_scans = settled + 1;
+            assert!(
+                !c.ready(top - 0.05, true),
+                "quiet {quiet}: bank not settled"
+            );
+        }
     }
 }

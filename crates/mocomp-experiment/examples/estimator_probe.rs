@@ -97,6 +97,7 @@ fn main() {
     // error of holding the current estimate instead (no prediction).
     let horizons = [0.05, 0.1, 0.15, 0.2];
     let mut p2 = [0.0f64; 4];
+    let mut pw = [0.0f64; 4];
     let mut h2 = [0.0f64; 4];
     let (mut z0, mut t) = (None, 0.0);
     let (mut worst, mut s2, mut n, mut rej, mut cost) = (0.0f64, 0.0, 0.0, 0, 0.0);
@@ -140,6 +141,31 @@ fn main() {
                     est.model_in_use()
                 );
             }
+            if std::env::var("DUMP").is_ok() {
+                let now_est = est.predict(t).unwrap().0;
+                let now_truth = twin.motion().z_um(t);
+                let d = |h: f64| {
+                    (est.predict(t + h).unwrap().0 - now_est)
+                        - (twin.motion().z_um(t + h) - now_truth)
+                };
+                let path: Vec<String> = (1..=6)
+                    .map(|i| {
+                        let h = 0.05 * i as f64;
+                        format!(
+                            "{:.1}/{:.1}",
+                            est.predict(t + h).unwrap().0 - now_est,
+                            twin.motion().z_um(t + h) - now_truth
+                        )
+                    })
+                    .collect();
+                println!(
+                    "dump {t:.3} truth {now_truth:.1} model {} err+0.1 {:.1} err+0.2 {:.1} path {}",
+                    est.model_in_use(),
+                    d(0.1),
+                    d(0.2),
+                    path.join(" ")
+                );
+            }
             if t > 5.0 {
                 let now_est = est.predict(t).unwrap().0;
                 let now_truth = twin.motion().z_um(t);
@@ -147,6 +173,7 @@ fn main() {
                     let dp = est.predict(t + h).unwrap().0 - now_est;
                     let dt = twin.motion().z_um(t + h) - now_truth;
                     p2[k] += (dp - dt).powi(2);
+                    pw[k] = pw[k].max((dp - dt).abs());
                     h2[k] += dt * dt;
                 }
                 let vt = twin.motion().v_um_per_s(t + 0.05);
@@ -166,8 +193,9 @@ fn main() {
     );
     for (k, h) in horizons.iter().enumerate() {
         println!(
-            "change over +{h:.2} s: predicted with RMS error {:.2} um; holding instead: {:.2} um",
+            "change over +{h:.2} s: predicted with RMS error {:.2} um (worst {:.1}); holding instead: {:.2} um",
             (p2[k] / n).sqrt(),
+            pw[k],
             (h2[k] / n).sqrt()
         );
     }

@@ -92,14 +92,16 @@ pub enum TaskConfig {
     },
 }
 
-/// When compensation engages after the warm-up (the same rule for every
-/// controller: it only uses the measured median ILM).
+/// When compensation engages after the warm-up.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum Engage {
-    /// At the first turning point of the measured retina motion (the
-    /// scan-to-scan median-ILM change reverses sign), as a surgeon engages
-    /// at end-expiration: no catch-up transient. At most 6 s after warm-up.
+    /// At a turning point, as a surgeon engages at end-expiration: no
+    /// catch-up transient. The controller decides (`Controller::ready`),
+    /// told whether the scan-to-scan median-ILM change just reversed sign:
+    /// the paper's controller engages at that measured reversal, the
+    /// predictive one where its own prediction says the retina stays slow
+    /// (docs/control.md). At most 6 s after warm-up.
     #[default]
     AtTurningPoint,
     /// As soon as the warm-up ends.

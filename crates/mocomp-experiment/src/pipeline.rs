@@ -343,17 +343,19 @@ impl CommandLoop {
                 if m.t_mid_s - self.engage_prev_t_s > ENGAGE_MAX_GAP_S {
                     self.engage_last_delta = 0.0;
                 }
+                let mut turning = false;
                 if let (Some(z), Some(z0)) = (m.ilm_median_um, self.engage_prev_ilm) {
                     let d = z - z0;
                     if d != 0.0 {
-                        if t >= self.warmup_s
-                            && d * self.engage_last_delta < 0.0
-                            && self.controller.ready()
-                        {
-                            self.engage_now = true;
-                        }
+                        turning = d * self.engage_last_delta < 0.0;
                         self.engage_last_delta = d;
                     }
+                }
+                // The controller decides, told whether the measured median
+                // ILM just reversed (a controller that predicts the motion
+                // can tell a slow moment itself).
+                if t >= self.warmup_s && self.controller.ready(t, turning) {
+                    self.engage_now = true;
                 }
                 if m.ilm_median_um.is_some() {
                     self.engage_prev_ilm = m.ilm_median_um;

@@ -1,0 +1,74 @@
+//! Closed-loop probe: runs a preset with the predictive controller and
+//! prints, every 10 ms, the truth next to what the controller predicted
+//! (its prediction for now + its horizon, 0.05 s), for offline analysis.
+//! `cargo run --release -p mocomp-experiment --example loop_probe -- physio-supine 16 > probe.txt`
+use mocomp_experiment::{
+    presets, run_observed, BuiltinSegmenters, ExperimentError, LoopEvent, LoopObserver, Sample,
+};
+
+/// Prints every event of interest; `est` sees the same scans as the
+/// controller's own estimator (same inputs, deterministic: same state).
+struct Print {
+    est: mocomp_control::RetinaEstimator,
+}
+impl LoopObserver for Print {
+    fn event(&mut self, e: &LoopEvent) -> Result<(), ExperimentError> {
+        if let LoopEvent::Scan {
+            t_s, measurement, ..
+        } = e
+        {
+            let u = self.est.update(&measurement.retina);
+            let samples: Vec<String> = measurement
+                .retina
+                .samples()
+                .map(|(b, t, z, c)| format!("{b}:{t:.3}:{z:.2}:{c}"))
+                .collect();
+            println!(
+                "scan {t_s:.3} model {} acc {} rej {} {}",
+                self.est.model_in_use(),
+                u.accepted,
+                u.rejected,
+                samples.join(" ")
+            );
+        }
+        match e {
+            LoopEvent::Tick {
+                t_s,
+                predicted_um: Some(p),
+                command: Some(c),
+                ..
+            }
+            | LoopEvent::Scan {
+                t_s,
+                predicted_um: Some(p),
+                command: c,
+                ..
+            } => println!("tick {t_s:.3} {p:.3} {:.4}", c.vz_mm_per_s),
+            LoopEvent::Engage { t_s, .. } => println!("engage {t_s:.3}"),
+            _ => {}
+        }
+        Ok(())
+    }
+    fn sample(&mut self, s: &Sample) -> Result<(), ExperimentError> {
+        println!(
+            "sample {:.3} {:.3} {:.3} {:.3}",
+            s.t_s, s.retina_z_um, s.needle_tip_z_um, s.distance_error_um
+        );
+        Ok(())
+    }
+}
+
+fn main() {
+    let mut a = std::env::args().skip(1);
+    let name = a.next().unwrap_or_else(|| "physio-supine".into());
+    let seed: u64 = a.next().and_then(|s| s.parse().ok()).unwrap_or(1);
+    let mut cfg = presets::preset(&name).expect("preset");
+    cfg.seed = seed;
+    let mut p = mocomp_control::PredictiveParams::default();
+    if let Some(v) = std::env::var("QUIET").ok().and_then(|s| s.parse().ok()) {
+        p.engage_quiet_s = v;
+    }
+    cfg.controller = mocomp_experiment::ControllerConfig::Predictive(Box::new(p));
+    let est = mocomp_control::RetinaEstimator::new(p.estimator).expect("estimator");
+    run_observed(&cfg, &BuiltinSegmenters, &mut Print { est }, &mut |_| {}).expect("run");
+}
