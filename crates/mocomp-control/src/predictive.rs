@@ -85,11 +85,11 @@ pub struct PredictiveParams {
     pub plan_trust_s: f64,
     /// Planner: cost of a full-acceleration step, um^2 (smoothness).
     pub plan_accel_cost_um2: f64,
-    /// Engage where the predicted retinal speed stays at most the motion's
-    /// mean speed for this long, s (0: at a measured turning point, as the
-    /// paper's controller). The measured turning point comes a scan late;
-    /// on a heartbeat the stroke after it is then already under way and a
-    /// still robot cannot catch it (physio-seated, session 9: 7 of 20
+    /// Engage only at a turning point after which the predicted retinal
+    /// speed stays at most the motion's mean speed for this long, s (0:
+    /// at any turning point). The measured turning point comes a scan
+    /// late; on a heartbeat the stroke after it may then be under way and
+    /// a still robot cannot catch it (physio-seated, session 9: 7 of 20
     /// seeds had their max error within 1 s of engaging).
     pub engage_quiet_s: f64,
     /// Engage only once the estimator has predicted with the same model
@@ -631,18 +631,15 @@ impl Controller for PredictiveController {
         self.command(now_s, robot)
     }
 
-    /// Not at the measured turning point, which comes a scan late (on a
-    /// heartbeat the next stroke is then under way): where the prediction
-    /// says the retina stays slow, once the estimator has locked on and
-    /// settled.
+    /// At a measured turning point, unless the prediction says the retina
+    /// is already fast again (the reversal is seen a scan late: on a
+    /// heartbeat the next stroke may be under way), and only once the
+    /// estimator has locked on and settled.
     fn ready(&self, now_s: f64, turning_point: bool) -> bool {
-        self.est.is_locked()
+        turning_point
+            && self.est.is_locked()
             && self.est.model_in_use_for() >= self.p.engage_settled_scans
-            && if self.p.engage_quiet_s > 0.0 {
-                self.quiet_ahead(now_s)
-            } else {
-                turning_point
-            }
+            && self.quiet_ahead(now_s)
     }
 
     fn observe(&mut self, _now_s: f64, m: &ScanMeasurement, robot: Option<TipPosition>) {
@@ -795,13 +792,13 @@ mod tests {
         assert!(worst < 0.5, "anchor off by {worst:.2} um");
     }
 
-    /// The predictive controller engages where it predicts the retina slow,
-    /// not at the measured turning point (a scan late: on a heartbeat the
-    /// next stroke is then under way): on a 100 um / 1 s sinusoid, ready
-    /// 0.05 s before its top without a measured reversal, not ready as it
-    /// crosses the middle at full speed even with one; with the check off
-    /// (`engage_quiet_s` 0), the measured reversal decides. Never before
-    /// the estimator's model in use has settled.
+    /// The predictive controller declines a measured turning point after
+    /// which it predicts the retina fast (the stroke a scan-late reversal
+    /// lands in) and accepts one after which it predicts it slow: on a
+    /// 100 um / 1 s sinusoid, ready 0.05 s before its top, not ready as it
+    /// crosses the middle at full speed; with the check off
+    /// (`engage_quiet_s` 0), ready at both. Never without a measured
+    /// turning point, nor before the estimator's model has settled.
     #[test]
     fn engages_only_where_the_predicted_motion_is_slow() {
         let period = 1.0;
@@ -824,17 +821,18 @@ mod tests {
             // crossing (full speed) a quarter period later.
             let top = ((t0 / period).floor() + 1.25) * period;
             let fast = top + 0.25 * period;
-            // Told that the measured ILM did not reverse before the top,
-            // and that it did before the zero crossing.
-            assert_eq!(
-                c.ready(top - 0.05, false),
-                quiet > 0.0,
+            assert!(
+                c.ready(top - 0.05, true),
                 "quiet {quiet}: slow ahead of the top"
             );
             assert_eq!(
                 c.ready(fast - 0.05, true),
                 quiet == 0.0,
                 "quiet {quiet}: full speed at the zero crossing"
+            );
+            assert!(
+                !c.ready(top - 0.05, false),
+                "quiet {quiet}: no turning point"
             );
             // Not before the estimator has kept its model for the scans
             // asked for.
