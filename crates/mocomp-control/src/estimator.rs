@@ -39,10 +39,6 @@ const PULSE: usize = KINEMATIC_MODELS + SERIES_MODELS;
 /// The pulse model is (re-)seeded from the best harmonic-series model once
 /// the bank has scored this many scans, and at most this often.
 const PULSE_SEED_SCANS: u32 = 20;
-/// Phase shifts the pulse re-alignment searches: +-REALIGN_MAX_RAD in
-/// 2 REALIGN_STEPS + 1 steps (0.8 rad: 0.13 s of a 1 s beat).
-const REALIGN_MAX_RAD: f64 = 0.8;
-const REALIGN_STEPS: i32 = 32;
 /// Pulse periods outside this range (s) mean the tracker lost the beat.
 const PULSE_PERIOD_RANGE_S: (f64, f64) = (0.3, 3.0);
 
@@ -80,10 +76,6 @@ pub struct EstimatorParams {
     /// amplitude, 1/s (the waveform's shape, nearly fixed from beat to
     /// beat).
     pub pulse_shape_psd_per_s: f64,
-    /// Pulse model: evidence (chi-square units, at `meas_sd_um`) a scan
-    /// must give for a phase shift before the phase is re-aligned (0:
-    /// never; `RetinaEstimator::realign_pulse`).
-    pub pulse_realign_evidence: f64,
     /// Per-scan forgetting factor of the models' prediction scores.
     pub score_forgetting: f64,
     /// Horizon over which the models' predictions are scored, s.
@@ -136,10 +128,6 @@ impl Default for EstimatorParams {
             // 8.7 / 9.6 / 7.7 um -> 7.2 / 6.8 / 7.1).
             pulse_amplitude_psd: 30.0,
             pulse_shape_psd_per_s: 1e-5,
-            // 100 at `meas_sd_um` 0.5: a 5-sigma improvement at the
-            // classical segmenter's ~1 um sample noise (25 also re-aligned
-            // on amplitude errors: physio-supine seed 7, 28 -> 67 um).
-            pulse_realign_evidence: 100.0,
             score_forgetting: 0.95,
             score_horizon_s: 0.15,
             meas_sd_um: 0.5,
@@ -193,12 +181,6 @@ impl EstimatorParams {
             self.pulse_shape_psd_per_s,
             0.0,
             1e3,
-        )?;
-        check(
-            "estimator.pulse_realign_evidence",
-            self.pulse_realign_evidence,
-            0.0,
-            1e6,
         )?;
         check(
             "estimator.score_forgetting",
@@ -466,8 +448,6 @@ pub struct RetinaEstimator {
     pulse_age: u32,
     /// Scans since the model in use last changed.
     best_for: u32,
-    /// Pulse phase re-alignments so far (`realign_pulse`).
-    realigned: u64,
     /// Scans that scored the bank since the last (re-)initialisation.
     scored: u32,
     /// Scans folded in since construction (never reset).
@@ -535,7 +515,6 @@ impl RetinaEstimator {
             scans: 0,
             pulse_age: 0,
             best_for: 0,
-            realigned: 0,
             scored: 0,
             updates: 0,
             before_last: None,
@@ -713,69 +692,6 @@ impl RetinaEstimator {
         x.iter().all(|v| v.is_finite()) && x[3] >= tau / hi && x[3] <= tau / lo
     }
 
-    /// Re-aligns the pulse model's phase before a scan's update when the
-    /// scan clearly shows the beat earlier or later than predicted: a
-    /// search over phase shifts. The waveform is far from linear in the
-    /// phase, and the extended update alone explains a late beat partly by
-    /// a smaller amplitude and then predicts no beat at all (physio-supine
-    /// seed 9: a beat 0.1 s late, then predicted 30 um short 0.05 s
-    /// ahead). Applied only when the best shift beats no shift by
-    /// `pulse_realign_evidence`; the phase variance grows by the shift
-    /// squared, so the scan's regular update then refines it.
-    fn realign_pulse(&mut self, obs: &RetinaObservation) {
-        let evidence = self.p.pulse_realign_evidence;
-        let (Some(kfs), true) = (self.kf.as_mut(), self.pulse_active && evidence > 0.0) else {
-            return;
-        };
-        let m = &self.models[PULSE];
-        let kf = &mut kfs[PULSE];
-        let r = self.p.meas_sd_um.powi(2);
-        // Each sample: the state at its time, its value, B-scan, and its
-        // variance without the phase's share.
-        let mut at = [([0.0; N], 0.0f64, 0usize, 0.0f64); MAX_BSCANS];
-        let mut n = 0;
-        let mut k = *kf;
-        let mut t0 = self.t_s;
-        for (b, t, z, _) in obs.samples() {
-            if t < t0 || n == MAX_BSCANS {
-                continue;
-            }
-            k.predict(m, t - t0);
-            t0 = t;
-            let h = m.h(&k.x, b);
-            let s = k.innovation_sd(&h, r).powi(2) - h[2] * h[2] * k.p[2][2];
-            at[n] = (k.x, z, b, s.max(r));
-            n += 1;
-        }
-        let prior = kf.p[2][2];
-        if n < 3 || !(prior > 0.0) {
-            return;
-        }
-        let cost = |d: f64| {
-            let mut c = d * d / prior;
-            for (x, z, b, s) in &at[..n] {
-                let mut y = *x;
-                y[2] += d;
-                c += (z - m.meas(&y, *b)).powi(2) / s;
-            }
-            c
-        };
-        let c0 = cost(0.0);
-        let (mut best, mut c_best) = (0.0, c0);
-        for i in -REALIGN_STEPS..=REALIGN_STEPS {
-            let d = REALIGN_MAX_RAD * i as f64 / REALIGN_STEPS as f64;
-            let c = cost(d);
-            if c < c_best {
-                (best, c_best) = (d, c);
-            }
-        }
-        if c_best.is_finite() && c0 - c_best > evidence {
-            kf.x[2] += best;
-            kf.p[2][2] += best * best;
-            self.realigned += 1;
-        }
-    }
-
     /// Folds in one scan's samples (in acquisition order).
     pub fn update(&mut self, obs: &RetinaObservation) -> ScanUpdate {
         let mut u = ScanUpdate::default();
@@ -827,9 +743,6 @@ impl RetinaEstimator {
                 }
             }
         }
-        // After the scoring: a score is the prediction made before this
-        // scan, not one already re-aligned on it.
-        self.realign_pulse(obs);
         for (b, t, z, _cols) in obs.samples() {
             let Some(kfs) = self.kf.as_mut() else {
                 self.init(t, b, z);
@@ -1054,11 +967,6 @@ impl RetinaEstimator {
     /// last scan).
     pub fn model_in_use_for(&self) -> u32 {
         self.best_for
-    }
-
-    /// Pulse phase re-alignments so far (`realign_pulse`).
-    pub fn realignments(&self) -> u64 {
-        self.realigned
     }
 
     /// Scans folded in so far (a change means a new scan).
