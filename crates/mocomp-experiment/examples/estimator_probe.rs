@@ -3,7 +3,8 @@
 //! and the estimator's cost per scan.
 //! `cargo run --release -p mocomp-experiment --example estimator_probe -- physio-seated`
 //! (`CLASSICAL=1`: the classical segmenter on rendered B-scans instead of
-//! oracle labels; `SEED`, and the estimator's PSDs, override the defaults).
+//! oracle labels; `SEED`, and the estimator's PSDs, override the defaults;
+//! `DUMP=1` prints each scan's predicted path against the truth).
 use mocomp_control::{
     Controller, EstimatorParams, PredictiveController, PredictiveParams, RetinaEstimator,
 };
@@ -142,28 +143,26 @@ fn main() {
                 );
             }
             if std::env::var("DUMP").is_ok() {
+                // Predicted and true change over the next 0.05..0.3 s.
                 let now_est = est.predict(t).unwrap().0;
                 let now_truth = twin.motion().z_um(t);
-                let d = |h: f64| {
-                    (est.predict(t + h).unwrap().0 - now_est)
-                        - (twin.motion().z_um(t + h) - now_truth)
-                };
-                let path: Vec<String> = (1..=6)
+                let path: Vec<(f64, f64)> = (1..=6)
                     .map(|i| {
                         let h = 0.05 * i as f64;
-                        format!(
-                            "{:.1}/{:.1}",
+                        (
                             est.predict(t + h).unwrap().0 - now_est,
-                            twin.motion().z_um(t + h) - now_truth
+                            twin.motion().z_um(t + h) - now_truth,
                         )
                     })
                     .collect();
+                let shown: Vec<String> =
+                    path.iter().map(|(p, q)| format!("{p:.1}/{q:.1}")).collect();
                 println!(
                     "dump {t:.3} truth {now_truth:.1} model {} err+0.1 {:.1} err+0.2 {:.1} path {}",
                     est.model_in_use(),
-                    d(0.1),
-                    d(0.2),
-                    path.join(" ")
+                    path[1].0 - path[1].1,
+                    path[3].0 - path[3].1,
+                    shown.join(" ")
                 );
             }
             if t > 5.0 {
