@@ -244,8 +244,8 @@ pub struct PredictiveController {
     /// (`anchor`); the anchor refers to that instant, not to the first
     /// command after it (up to a command period later: ~5 um of heartbeat).
     anchor_at: Option<(f64, Option<f64>)>,
-    /// Sum and count of the estimated retinal speed at each scan since the
-    /// estimator was ready: the motion's mean speed (um/s).
+    /// Sum and count of the estimated retinal speed at each scan from the
+    /// estimator being ready to engagement: the motion's mean speed (um/s).
     speed_sum: (f64, f64),
 }
 
@@ -416,7 +416,7 @@ impl PredictiveController {
         let mean = sum / n;
         let steps = (window / self.p.command_period_s).ceil() as usize;
         (0..=steps).all(|k| {
-            let t = now_s + window * k as f64 / steps.max(1) as f64;
+            let t = now_s + window * k as f64 / steps as f64;
             self.est
                 .predict(t)
                 .is_some_and(|(_, v)| v.is_finite() && v.abs() <= mean)
@@ -648,7 +648,8 @@ impl Controller for PredictiveController {
         }
         self.est.update(&m.retina);
         self.refine_anchor();
-        if self.est.is_ready() {
+        // The mean speed only matters until compensation engages (`ready`).
+        if self.anchor_at.is_none() && self.anchor_um.is_none() && self.est.is_ready() {
             if let Some((_, v)) = self.est.predict(self.est.time_s()) {
                 if v.is_finite() {
                     self.speed_sum.0 += v.abs();
