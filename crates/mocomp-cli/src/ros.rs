@@ -402,7 +402,7 @@ pub fn node(a: &NodeArgs) -> Result<()> {
     install_signal_handlers();
     let g = cfg.twin.geometry;
     let segmenter = segmenters().make(&cfg.segmenter, cfg.seed).map_err(user)?;
-    let mut perception = Perception::new(segmenter, &g, cfg.seed);
+    let mut worker = PerceptionWorker::new(Perception::new(segmenter, &g, cfg.seed), &g)?;
     let controller = trial_controller(&cfg, cfg.seed).map_err(user)?;
     let mut lp = CommandLoop::new(&cfg, controller, None).map_err(user)?;
 
@@ -460,7 +460,6 @@ pub fn node(a: &NodeArgs) -> Result<()> {
     let mut problems = Problems::default();
     let mut robot: Option<TipPosition> = None;
     let mut group: Vec<(f64, BScan)> = Vec::with_capacity(g.n_bscans);
-    let mut scan = B5Scan::allocate(&g, false);
     let mut seq = 0u64;
     let mut latencies_ms: Vec<f64> = Vec::new();
     let mut scans_used = 0u64;
@@ -574,6 +573,25 @@ pub fn node(a: &NodeArgs) -> Result<()> {
                 if group.len() < g.n_bscans {
                     continue;
                 }
+                let t_end = group[g.n_bscans - 1].0;
+                if arrived - t_end > a.stale_after {
+                    problems.report(
+                        &who,
+                        "stale B5-scan",
+                        &format!("{:.3} s old when complete; ignored", arrived - t_end),
+                    );
+                    group.clear();
+                    continue;
+                }
+                let Some(mut scan) = worker.take_buffer() else {
+                    problems.report(
+                        &who,
+                        "pipeline busy",
+                        &format!("{PIPELINE_DEPTH} B5-scans still being measured; B5-scan dropped"),
+                    );
+                    group.clear();
+                    continue;
+                };
                 for (i, (s, b)) in group.drain(..).enumerate() {
                     scan.t_bscan_s[i] = s;
                     scan.bscans[i] = b;
@@ -582,21 +600,17 @@ pub fn node(a: &NodeArgs) -> Result<()> {
                 seq += 1;
                 scan.t_start_s = scan.t_bscan_s[0];
                 scan.t_end_s = scan.t_bscan_s[g.n_bscans - 1];
-                if arrived - scan.t_end_s > a.stale_after {
-                    problems.report(
-                        &who,
-                        "stale B5-scan",
-                        &format!("{:.3} s old when complete; ignored", arrived - scan.t_end_s),
-                    );
-                    continue;
-                }
                 if let Some(r) = recorder.as_mut() {
                     r.record_scan(0, &scan)?;
                 }
                 started = true;
-                let (m, _) = perception
-                    .measure(&scan, &mut |_| false)
-                    .map_err(|e| anyhow!(e))?;
+                worker.submit(scan, arrived)?;
+            }
+            // Measured B5-scans reach the controller in order.
+            while let Some(done) = worker.try_done()? {
+                let arrived = done.arrived_s;
+                let m = done.result.map_err(|e| anyhow!(e))?;
+                worker.recycle(done.scan);
                 let t = now();
                 let robot_now = robot.filter(|r| t - r.t_s <= a.pose_timeout);
                 let step = lp.on_scan(t, &m, robot_now, &mut |f| fired.push(f))?;
@@ -691,6 +705,111 @@ pub fn node(a: &NodeArgs) -> Result<()> {
         f?;
     }
     result
+}
+
+/// The node's B5-scans are measured off the command thread, so the
+/// controller keeps its 10 ms command period while a scan is segmented
+/// (tens of ms with the classical segmenter, more with the UNet). In
+/// process the twin models the same: commands go on during `processing_s`.
+/// Blocking the command loop instead held each command 40-70 ms once per
+/// scan, and the planner, which plans 10 ms steps, rang at engagement
+/// (over ROS 11 um against 2.4 in process, `tests/ros_loop.rs`).
+struct PerceptionWorker {
+    jobs: Option<std::sync::mpsc::SyncSender<MeasureJob>>,
+    done: std::sync::mpsc::Receiver<MeasuredScan>,
+    /// Scan buffers not in the worker (reused: no allocation per scan).
+    free: Vec<B5Scan>,
+    handle: Option<std::thread::JoinHandle<()>>,
+}
+
+struct MeasureJob {
+    scan: B5Scan,
+    /// When the B5-scan's last B-scan arrived (node time, s).
+    arrived_s: f64,
+}
+
+struct MeasuredScan {
+    scan: B5Scan,
+    arrived_s: f64,
+    result: Result<mocomp_perception::ScanMeasurement, mocomp_experiment::ExperimentError>,
+}
+
+/// B5-scans the pipeline may hold at once (one measured, the rest queued:
+/// ~0.3 s of backlog at 10 B5-scans/s before a scan is dropped).
+const PIPELINE_DEPTH: usize = 3;
+
+impl PerceptionWorker {
+    fn new(mut perception: Perception, g: &mocomp_core::ScanGeometry) -> Result<Self> {
+        let (jobs, jobs_rx) = std::sync::mpsc::sync_channel::<MeasureJob>(PIPELINE_DEPTH);
+        let (done_tx, done) = std::sync::mpsc::sync_channel::<MeasuredScan>(PIPELINE_DEPTH);
+        let handle = std::thread::Builder::new()
+            .name("perception".into())
+            .spawn(move || {
+                for job in jobs_rx {
+                    let result = perception
+                        .measure(&job.scan, &mut |_| false)
+                        .map(|(m, _)| m);
+                    let out = MeasuredScan {
+                        scan: job.scan,
+                        arrived_s: job.arrived_s,
+                        result,
+                    };
+                    if done_tx.send(out).is_err() {
+                        return;
+                    }
+                }
+            })
+            .context("cannot start the perception thread")?;
+        Ok(Self {
+            jobs: Some(jobs),
+            done,
+            free: (0..PIPELINE_DEPTH)
+                .map(|_| B5Scan::allocate(g, false))
+                .collect(),
+            handle: Some(handle),
+        })
+    }
+
+    /// A buffer for the next B5-scan, if the pipeline is not full.
+    fn take_buffer(&mut self) -> Option<B5Scan> {
+        self.free.pop()
+    }
+
+    fn submit(&mut self, scan: B5Scan, arrived_s: f64) -> Result<()> {
+        let jobs = self
+            .jobs
+            .as_ref()
+            .context("the perception thread is stopped")?;
+        jobs.send(MeasureJob { scan, arrived_s })
+            .map_err(|_| anyhow!("the perception thread stopped"))
+    }
+
+    /// A measured scan, if one is ready (its buffer goes back with
+    /// [`Self::recycle`]).
+    fn try_done(&mut self) -> Result<Option<MeasuredScan>> {
+        match self.done.try_recv() {
+            Ok(m) => Ok(Some(m)),
+            Err(std::sync::mpsc::TryRecvError::Empty) => Ok(None),
+            Err(std::sync::mpsc::TryRecvError::Disconnected) => {
+                Err(anyhow!("the perception thread stopped"))
+            }
+        }
+    }
+
+    fn recycle(&mut self, scan: B5Scan) {
+        self.free.push(scan);
+    }
+}
+
+impl Drop for PerceptionWorker {
+    fn drop(&mut self) {
+        self.jobs = None;
+        // Drain so a worker blocked on a full result queue can finish.
+        while self.done.recv().is_ok() {}
+        if let Some(h) = self.handle.take() {
+            let _ = h.join();
+        }
+    }
 }
 
 /// `mocomp twin-node` arguments.
