@@ -4,7 +4,9 @@
 //! `cargo run --release -p mocomp-experiment --example estimator_probe -- physio-seated`
 //! (`CLASSICAL=1`: the classical segmenter on rendered B-scans instead of
 //! oracle labels; `SEED`, and the estimator's PSDs, override the defaults;
-//! `DUMP=1` prints each scan's predicted path against the truth).
+//! `DUMP=1` prints each scan's predicted path against the truth;
+//! `STAMP=<B-scan duration, s>` stamps each sample at the mean time of the
+//! A-scans it used).
 use mocomp_control::{
     Controller, EstimatorParams, PredictiveController, PredictiveParams, RetinaEstimator,
 };
@@ -44,7 +46,21 @@ fn main() {
         Box::new(OracleSegmenter::new(0.0, 1))
     };
     let mut surf = Surfaces::new(g.n_bscans, g.a_scans);
-    let mut an = SurfaceAnalyzer::new(&g, 1);
+    // `STAMP=0.02`: samples stamped at the mean time of the A-scans they
+    // used (B-scans of 0.02 s), not at the B-scans' mid-times as in the
+    // pipeline (docs/control.md, "Where the targets stand (session 11)").
+    let bscan_s = std::env::var("STAMP")
+        .ok()
+        .and_then(|s| s.parse::<f64>().ok())
+        .unwrap_or(0.0);
+    let mut an = SurfaceAnalyzer::with_tracker(
+        &g,
+        1,
+        mocomp_perception::TrackerParams {
+            bscan_s,
+            ..Default::default()
+        },
+    );
     let mut p = EstimatorParams::default();
     if let Some(q) = q {
         p.jerk_psd = [q; mocomp_control::KINEMATIC_MODELS];
@@ -75,6 +91,7 @@ fn main() {
     for (var, field) in [
         ("MEAS_SD", &mut p.meas_sd_um),
         ("PULSE_RATE", &mut p.pulse_rate_psd),
+        ("SERIES_OFFSET", &mut p.series_offset_psd),
         ("PULSE_PHASE", &mut p.pulse_phase_psd),
         ("PULSE_AMPLITUDE", &mut p.pulse_amplitude_psd),
         ("PULSE_SHAPE", &mut p.pulse_shape_psd_per_s),

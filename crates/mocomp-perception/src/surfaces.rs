@@ -151,6 +151,14 @@ impl SurfaceAnalyzer {
         }
     }
 
+    /// An analyzer whose retina tracker uses `p`.
+    pub fn with_tracker(g: &ScanGeometry, seed: u64, p: TrackerParams) -> Self {
+        Self {
+            tracker: RetinaTracker::new(g, p),
+            ..Self::new(g, seed)
+        }
+    }
+
     /// Measures one B5-scan's surfaces, all B-scans taken as acquired at
     /// `t_mid_s` (use [`SurfaceAnalyzer::analyze_timed`] when the B-scan
     /// times are known).

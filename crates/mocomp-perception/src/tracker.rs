@@ -32,6 +32,13 @@ pub struct TrackerParams {
     pub min_columns: usize,
     /// Valid scans averaged into the template before it is frozen.
     pub template_scans: u32,
+    /// How long one B-scan takes to acquire, s, its A-scans in column
+    /// order. A sample is then stamped at the mean acquisition time of the
+    /// A-scans it used rather than at the B-scan's mid-time (the needle's
+    /// shadow hides one side). 0: mid-time, what the pipeline uses
+    /// (timed stamps predict better open loop, but did not help the
+    /// closed loop and cost injections under faults: docs/control.md).
+    pub bscan_s: f64,
 }
 
 impl Default for TrackerParams {
@@ -40,6 +47,7 @@ impl Default for TrackerParams {
             trim_rows: 3.0,
             min_columns: 60,
             template_scans: 8,
+            bscan_s: 0.0,
         }
     }
 }
@@ -174,6 +182,22 @@ impl RetinaTracker {
                 self.trimmed_mean()
             };
             let Some(d) = d_rows else { continue };
+            if self.p.bscan_s > 0.0 && n > 1 {
+                // Mean column of the A-scans within the trim of `d`.
+                let (mut sc, mut k) = (0.0, 0usize);
+                let tpl = &self.template[b * n..(b + 1) * n];
+                for (c, (&r, &t)) in line.iter().zip(tpl).enumerate() {
+                    if r >= 0 && t.is_finite() && (r as f64 - t - d).abs() <= self.p.trim_rows + 1.0
+                    {
+                        sc += c as f64;
+                        k += 1;
+                    }
+                }
+                if k > 0 {
+                    let frac = sc / k as f64 / (n - 1) as f64 - 0.5;
+                    out.t_s[b] += frac * self.p.bscan_s;
+                }
+            }
             any = true;
             out.dz_um[b] = d * self.um_per_row;
             out.columns[b] = line
@@ -279,6 +303,64 @@ mod tests {
         let o = tr.observe(&ilm, &t);
         for (_, _, d_um, _) in o.samples() {
             assert!((d_um / g.um_per_row - 2.0).abs() < 0.1, "{d_um}");
+        }
+    }
+
+    /// A retina moving at `v` rows/s seen by A-scans acquired in column
+    /// order over `bscan_s`: column `c` at `(c / (n - 1) - 0.5) bscan_s`
+    /// from the B-scan's mid-time, as the twin renders them.
+    fn moving_surface(
+        g: &ScanGeometry,
+        t_mid: f64,
+        v: f64,
+        bscan_s: f64,
+        hidden: usize,
+        out: &mut [i16],
+    ) {
+        let n = g.a_scans;
+        for b in 0..g.n_bscans {
+            for c in 0..n {
+                let t = t_mid + (c as f64 / (n - 1) as f64 - 0.5) * bscan_s;
+                let x = c as f64 - 500.0;
+                let f = 300.0 + 0.13 * x + x * x / 9000.0 + b as f64 * 0.4 + v * t;
+                out[b * n + c] = if c < hidden { -1 } else { f.ceil() as i16 };
+            }
+        }
+    }
+
+    #[test]
+    fn samples_are_stamped_at_the_mean_time_of_the_a_scans_used() {
+        let g = ScanGeometry::default();
+        let bscan_s = 0.02;
+        let p = TrackerParams {
+            bscan_s,
+            ..TrackerParams::default()
+        };
+        let (mut timed, mut mid) = (
+            RetinaTracker::new(&g, p),
+            RetinaTracker::new(&g, TrackerParams::default()),
+        );
+        let mut ilm = vec![-1i16; g.n_bscans * g.a_scans];
+        for _ in 0..10 {
+            moving_surface(&g, 0.0, 0.0, bscan_s, 0, &mut ilm);
+            timed.observe(&ilm, &[0.0; 5]);
+            mid.observe(&ilm, &[0.0; 5]);
+        }
+        // 100 rows/s (~270 um/s: a systolic stroke) with the left 400
+        // columns in the needle's shadow: the columns used are the later
+        // A-scans, on average 0.2 of a B-scan after its mid-time.
+        let (v, t_mid) = (100.0, 1.0);
+        moving_surface(&g, t_mid, v, bscan_s, 400, &mut ilm);
+        let t = [t_mid; 5];
+        let (a, b) = (timed.observe(&ilm, &t), mid.observe(&ilm, &t));
+        for ((_, ta, da, _), (_, tb, db, _)) in a.samples().zip(b.samples()) {
+            let (ea, eb) = (da / g.um_per_row - v * ta, db / g.um_per_row - v * tb);
+            assert!((ta - t_mid - 0.2 * bscan_s).abs() < 2e-4, "stamp {ta}");
+            assert!(
+                ea.abs() < 0.05,
+                "timed: {ea} rows off the motion at its stamp"
+            );
+            assert!(eb.abs() > 0.3, "mid-time: {eb} rows off (v x 4 ms = 0.4)");
         }
     }
 
