@@ -1158,3 +1158,37 @@ pub fn twin_node(a: &TwinNodeArgs) -> Result<()> {
     }
     result
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use mocomp_experiment::SegmenterConfig;
+
+    /// The node's perception thread: scans come back in order, the
+    /// pipeline holds at most `PIPELINE_DEPTH`, and buffers are reused.
+    #[test]
+    fn the_perception_thread_keeps_order_and_bounds_the_pipeline() {
+        let g = mocomp_core::ScanGeometry::default();
+        let seg = segmenters().make(&SegmenterConfig::Classical, 1).unwrap();
+        let mut w = PerceptionWorker::new(Perception::new(seg, &g, 1), &g).unwrap();
+        for k in 0..PIPELINE_DEPTH {
+            let mut scan = w.take_buffer().expect("a free buffer");
+            scan.seq = k as u64;
+            w.submit(scan, k as f64).unwrap();
+        }
+        assert!(w.take_buffer().is_none(), "the pipeline is full");
+        let mut back = Vec::new();
+        while back.len() < PIPELINE_DEPTH {
+            if let Some(done) = w.try_done().unwrap() {
+                assert!(done.result.is_ok(), "{:?}", done.result.err());
+                back.push((done.scan.seq, done.arrived_s));
+                w.recycle(done.scan);
+            } else {
+                std::thread::sleep(Duration::from_millis(1));
+            }
+        }
+        let expected: Vec<(u64, f64)> = (0..PIPELINE_DEPTH).map(|k| (k as u64, k as f64)).collect();
+        assert_eq!(back, expected);
+        assert!(w.take_buffer().is_some(), "buffers are recycled");
+    }
+}
