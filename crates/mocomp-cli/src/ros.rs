@@ -309,6 +309,12 @@ pub struct NodeArgs {
     /// Drop a partial B5-scan when consecutive B-scan stamps are further apart (s).
     #[arg(long, default_value_t = 0.06)]
     max_bscan_gap: f64,
+    /// A stamp gap at least this long marks the start of a B5-scan frame
+    /// (s): B-scans follow each other every B-scan time (0.02 s in the
+    /// twin), frames after a fly-back. Grouping starts, and restarts after
+    /// a lost B-scan, only there.
+    #[arg(long, default_value_t = 0.025)]
+    min_frame_gap: f64,
     /// A B5-scan older than this when complete is stale and ignored (s).
     #[arg(long, default_value_t = 1.0)]
     stale_after: f64,
@@ -366,6 +372,7 @@ pub fn node(a: &NodeArgs) -> Result<()> {
     }
     for (name, v) in [
         ("--max-bscan-gap", a.max_bscan_gap),
+        ("--min-frame-gap", a.min_frame_gap),
         ("--stale-after", a.stale_after),
         ("--pose-timeout", a.pose_timeout),
     ] {
@@ -460,6 +467,7 @@ pub fn node(a: &NodeArgs) -> Result<()> {
     let mut problems = Problems::default();
     let mut robot: Option<TipPosition> = None;
     let mut group: Vec<(f64, BScan)> = Vec::with_capacity(g.n_bscans);
+    let mut align = FrameAlign::new(a.min_frame_gap);
     let mut seq = 0u64;
     let mut latencies_ms: Vec<f64> = Vec::new();
     let mut scans_used = 0u64;
@@ -527,9 +535,11 @@ pub fn node(a: &NodeArgs) -> Result<()> {
                     Err(e) => {
                         problems.report(&who, "undecodable image", &e.to_string());
                         group.clear();
+                        align.lost(None);
                         continue;
                     }
                 };
+                let stamp = img.header.stamp.as_s() - t0;
                 let b = match mocomp_record::image_to_bscan_with(&img, a.mono16_shift) {
                     Ok(b) if b.a_scans() == g.a_scans && b.rows() == g.rows => b,
                     Ok(b) => {
@@ -545,15 +555,16 @@ pub fn node(a: &NodeArgs) -> Result<()> {
                             ),
                         );
                         group.clear();
+                        align.lost(Some(stamp));
                         continue;
                     }
                     Err(e) => {
                         problems.report(&who, "bad image", &format!("{e}; B5-scan dropped"));
                         group.clear();
+                        align.lost(Some(stamp));
                         continue;
                     }
                 };
-                let stamp = img.header.stamp.as_s() - t0;
                 if let Some(&(last, _)) = group.last() {
                     if !(stamp > last && stamp - last <= a.max_bscan_gap) {
                         problems.report(
@@ -567,7 +578,11 @@ pub fn node(a: &NodeArgs) -> Result<()> {
                             ),
                         );
                         group.clear();
+                        align.lost(Some(last));
                     }
+                }
+                if !align.admit(stamp, group.is_empty()) {
+                    continue;
                 }
                 group.push((stamp, b));
                 if group.len() < g.n_bscans {
@@ -705,6 +720,51 @@ pub fn node(a: &NodeArgs) -> Result<()> {
         f?;
     }
     result
+}
+
+/// Where B5-scans start in the stream of B-scans. The node may start, or
+/// lose a B-scan, in the middle of a frame; five grouped from there would
+/// mix two frames, and a B-scan's place in its frame is its slice of the
+/// retina (the tracker's templates and the estimator's per-B-scan offsets
+/// are kept per place). In CI the node once started at the third B-scan of
+/// a frame, grouped wrongly until a slow frame realigned it, and the
+/// loop's max error was 12.6 um against ~2 in process.
+struct FrameAlign {
+    min_gap_s: f64,
+    last_s: Option<f64>,
+    aligned: bool,
+}
+
+impl FrameAlign {
+    fn new(min_gap_s: f64) -> Self {
+        Self {
+            min_gap_s,
+            last_s: None,
+            aligned: false,
+        }
+    }
+
+    /// Whether the B-scan stamped `stamp_s` joins a B5-scan (`starting`:
+    /// none is being collected). Until aligned, only a B-scan after a
+    /// frame gap (or a jump of the stamps back in time) starts one.
+    fn admit(&mut self, stamp_s: f64, starting: bool) -> bool {
+        let boundary = self
+            .last_s
+            .is_some_and(|l| (stamp_s - l).abs() >= self.min_gap_s);
+        self.last_s = Some(stamp_s);
+        if starting && !self.aligned {
+            self.aligned = boundary;
+        }
+        self.aligned
+    }
+
+    /// A B-scan was lost or dropped: wait for the next frame. `last_s`:
+    /// the stamp of the last B-scan before the next one, if known (else the
+    /// next B-scan's gap says nothing: it may span the lost one).
+    fn lost(&mut self, last_s: Option<f64>) {
+        self.aligned = false;
+        self.last_s = last_s;
+    }
 }
 
 /// The node's B5-scans are measured off the command thread, so the
@@ -1163,6 +1223,36 @@ pub fn twin_node(a: &TwinNodeArgs) -> Result<()> {
 mod tests {
     use super::*;
     use mocomp_experiment::SegmenterConfig;
+
+    /// Grouping starts at a frame boundary, also when the node starts in
+    /// the middle of a frame or loses a B-scan.
+    #[test]
+    fn b5_scans_start_at_a_frame_boundary() {
+        // Frames of 5 B-scans 20 ms apart, 14 ms fly-back between frames.
+        let stamp = |frame: usize, b: usize| frame as f64 * 0.114 + b as f64 * 0.02;
+        let mut al = FrameAlign::new(0.025);
+        let mut group = 0;
+        let mut firsts = Vec::new();
+        for (f, b) in (2..5)
+            .map(|b| (0, b))
+            .chain((1..3).flat_map(|f| (0..5).map(move |b| (f, b))))
+        {
+            if al.admit(stamp(f, b), group == 0) {
+                if group == 0 {
+                    firsts.push((f, b));
+                }
+                group = (group + 1) % 5;
+            }
+        }
+        assert_eq!(firsts, [(1, 0), (2, 0)], "joined mid-frame");
+        // B-scan 2 of frame 3 lost: the rest of the frame is skipped.
+        al.lost(None);
+        let admitted: Vec<bool> = [(3, 3), (3, 4), (4, 0), (4, 1)]
+            .iter()
+            .map(|&(f, b)| al.admit(stamp(f, b), true))
+            .collect();
+        assert_eq!(admitted, [false, false, true, true]);
+    }
 
     /// The node's perception thread: scans come back in order, the
     /// pipeline holds at most `PIPELINE_DEPTH`, and buffers are reused.
