@@ -175,20 +175,20 @@ impl RetinaTracker {
                     .filter(|(&r, t)| r >= 0 && t.is_finite())
                     .map(|(&r, &t)| r as f64 - t),
             );
-            let d_rows = if self.scans_in == 0 {
+            let trimmed = if self.scans_in == 0 {
                 // The first valid scan defines the zero displacement.
-                (line.iter().filter(|&&r| r >= 0).count() >= self.p.min_columns).then_some(0.0)
+                (line.iter().filter(|&&r| r >= 0).count() >= self.p.min_columns)
+                    .then_some((0.0, 0.0))
             } else {
                 self.trimmed_mean()
             };
-            let Some(d) = d_rows else { continue };
+            let Some((d, med)) = trimmed else { continue };
             if self.p.bscan_s > 0.0 && n > 1 {
-                // Mean column of the A-scans within the trim of `d`.
+                // Mean column of the A-scans the trimmed mean used.
                 let (mut sc, mut k) = (0.0, 0usize);
                 let tpl = &self.template[b * n..(b + 1) * n];
                 for (c, (&r, &t)) in line.iter().zip(tpl).enumerate() {
-                    if r >= 0 && t.is_finite() && (r as f64 - t - d).abs() <= self.p.trim_rows + 1.0
-                    {
+                    if r >= 0 && t.is_finite() && (r as f64 - t - med).abs() <= self.p.trim_rows {
                         sc += c as f64;
                         k += 1;
                     }
@@ -230,8 +230,9 @@ impl RetinaTracker {
         out
     }
 
-    /// Mean of the differences within `trim_rows` of their median.
-    fn trimmed_mean(&mut self) -> Option<f64> {
+    /// Mean of the differences within `trim_rows` of their median, and
+    /// that median.
+    fn trimmed_mean(&mut self) -> Option<(f64, f64)> {
         if self.diffs.len() < self.p.min_columns {
             return None;
         }
@@ -243,7 +244,7 @@ impl RetinaTracker {
                 k += 1;
             }
         }
-        (k >= self.p.min_columns).then(|| s / k as f64)
+        (k >= self.p.min_columns).then(|| (s / k as f64, med))
     }
 }
 
