@@ -32,6 +32,9 @@ pub const PLAN_STEPS: usize = 32;
 const N: usize = PLAN_STEPS;
 /// Coordinate-descent sweeps per plan.
 const SWEEPS: usize = 24;
+/// Sweeps per plan over a scenario tree (each costs one plain sweep per
+/// scenario).
+const SWEEPS_TREE: usize = 12;
 
 /// Robot model and cost of the planner.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -62,8 +65,8 @@ pub struct Planner {
     b: [[f64; N]; N],
     /// `B^T W B + lambda I`.
     h: [[f64; N]; N],
-    /// The last plan (warm start).
-    a: [f64; N],
+    /// The last plan of each scenario (warm start).
+    a: [[f64; N]; MAX_SCENARIOS],
 }
 
 impl Planner {
@@ -108,7 +111,7 @@ impl Planner {
             w,
             b,
             h,
-            a: [0.0; N],
+            a: [[0.0; N]; MAX_SCENARIOS],
         }
     }
 
@@ -119,7 +122,7 @@ impl Planner {
 
     /// Forgets the warm start.
     pub fn reset(&mut self) {
-        self.a = [0.0; N];
+        self.a = [[0.0; N]; MAX_SCENARIOS];
     }
 
     /// One step of the robot model: first-order response to command `c`.
@@ -141,9 +144,32 @@ impl Planner {
         u_prev: f64,
         goal: &[f64; N],
     ) -> f64 {
+        self.plan_tree(z0_um, v0_um_per_s, pending, u_prev, &Scenarios::one(goal))
+    }
+
+    /// Like [`Planner::plan`], over a scenario tree: each scenario `s` is a
+    /// possible future goal with weight `p_s`; the plan's first `shared`
+    /// steps are common to all (nothing new is known before then), the
+    /// rest is each scenario's own (the plan can still react once the next
+    /// scan tells the scenarios apart). It minimises the expected cost.
+    /// Why: with the acceleration limit binding, a plan that follows only
+    /// the expected goal commits the robot to a speed it cannot shed in
+    /// time if the beat turns out smaller or earlier; the tree hedges
+    /// exactly as much as the limit makes necessary (without a binding
+    /// limit it reduces to following the expected goal).
+    pub fn plan_tree(
+        &mut self,
+        z0_um: f64,
+        v0_um_per_s: f64,
+        pending: &[f64],
+        u_prev: f64,
+        sc: &Scenarios,
+    ) -> f64 {
+        let ns = sc.n.clamp(1, MAX_SCENARIOS);
+        let shared = sc.shared.clamp(1, N);
         // Free response: the pending commands, then `u_prev` held.
         let (mut z, mut v) = (z0_um, v0_um_per_s);
-        let mut r = [0.0; N];
+        let mut zf = [0.0; N];
         for k in 0..N {
             let c = match pending.get(k) {
                 Some(&c) if k < self.delay => c,
@@ -152,41 +178,110 @@ impl Planner {
             let v1 = self.robot_step(v, c);
             z += self.m.dt_s * 0.5 * (v + v1);
             v = v1;
-            r[k] = goal[k] - z;
+            zf[k] = z;
         }
-        // Linear term f = B^T W r.
-        let mut f = [0.0; N];
-        for i in 0..N {
-            f[i] = (0..N).map(|k| self.b[k][i] * self.w[k] * r[k]).sum();
-        }
-        // Warm start: the previous plan shifted by one step.
-        let mut a = [0.0; N];
-        a[..N - 1].copy_from_slice(&self.a[1..]);
         let amax = self.m.accel_max_um_per_s2;
-        // Gradient g = H a - f, kept up to date.
-        let mut g = [0.0; N];
-        for i in 0..N {
-            g[i] = (0..N).map(|j| self.h[i][j] * a[j]).sum::<f64>() - f[i];
+        let mut a = [[0.0; N]; MAX_SCENARIOS];
+        let mut g = [[0.0; N]; MAX_SCENARIOS];
+        let mut fs = [[0.0; N]; MAX_SCENARIOS];
+        for s in 0..ns {
+            // Linear term f = B^T W r, r the goal minus the free response.
+            let mut f = [0.0; N];
+            for i in 0..N {
+                f[i] = (0..N)
+                    .map(|k| self.b[k][i] * self.w[k] * (sc.goal[s][k] - zf[k]))
+                    .sum();
+            }
+            // Warm start: the previous plan shifted by one step.
+            a[s][..N - 1].copy_from_slice(&self.a[s][1..]);
+            a[s][N - 1] = 0.0;
+            for i in 0..N {
+                a[s][i] = a[s][i].clamp(-amax, amax);
+            }
+            fs[s] = f;
         }
-        for _ in 0..SWEEPS {
+        let psum: f64 = sc.p[..ns].iter().sum();
+        // The common steps start common: the scenarios' weighted mean.
+        for i in 0..shared {
+            let m = (0..ns).map(|s| sc.p[s] * a[s][i]).sum::<f64>() / psum;
+            for s in 0..ns {
+                a[s][i] = m;
+            }
+        }
+        for s in 0..ns {
+            // Gradient g = H a - f, kept up to date.
+            for i in 0..N {
+                g[s][i] = (0..N).map(|j| self.h[i][j] * a[s][j]).sum::<f64>() - fs[s][i];
+            }
+        }
+        let sweeps = if ns == 1 { SWEEPS } else { SWEEPS_TREE };
+        for _ in 0..sweeps {
             for i in 0..N {
                 let hii = self.h[i][i];
-                let new = (a[i] - g[i] / hii).clamp(-amax, amax);
-                let d = new - a[i];
-                if d != 0.0 {
-                    a[i] = new;
-                    for j in 0..N {
-                        g[j] += self.h[j][i] * d;
+                if i < shared {
+                    // A common step: the expected gradient over scenarios
+                    // (all start from the same common value).
+                    let gc: f64 = (0..ns).map(|s| sc.p[s] * g[s][i]).sum::<f64>() / psum;
+                    let new = (a[0][i] - gc / hii).clamp(-amax, amax);
+                    let d = new - a[0][i];
+                    if d != 0.0 {
+                        for s in 0..ns {
+                            a[s][i] += d;
+                            for j in 0..N {
+                                g[s][j] += self.h[j][i] * d;
+                            }
+                        }
+                    }
+                } else {
+                    for s in 0..ns {
+                        let new = (a[s][i] - g[s][i] / hii).clamp(-amax, amax);
+                        let d = new - a[s][i];
+                        if d != 0.0 {
+                            a[s][i] = new;
+                            for j in 0..N {
+                                g[s][j] += self.h[j][i] * d;
+                            }
+                        }
                     }
                 }
             }
         }
-        self.a = if a.iter().all(|x| x.is_finite()) {
-            a
+        if a[..ns].iter().all(|x| x.iter().all(|y| y.is_finite())) {
+            self.a[..ns].copy_from_slice(&a[..ns]);
         } else {
-            [0.0; N]
-        };
-        u_prev + self.m.dt_s * self.a[0]
+            self.a = [[0.0; N]; MAX_SCENARIOS];
+        }
+        u_prev + self.m.dt_s * self.a[0][0]
+    }
+}
+
+/// Most scenarios a [`Scenarios`] tree holds.
+pub const MAX_SCENARIOS: usize = 5;
+
+/// The goals of a scenario tree for [`Planner::plan_tree`].
+#[derive(Debug, Clone, Copy)]
+pub struct Scenarios {
+    /// Scenarios in use (1..=`MAX_SCENARIOS`).
+    pub n: usize,
+    /// Goal of each scenario at steps 1..=N.
+    pub goal: [[f64; N]; MAX_SCENARIOS],
+    /// Weights (need not sum to 1; positive).
+    pub p: [f64; MAX_SCENARIOS],
+    /// Plan steps common to all scenarios.
+    pub shared: usize,
+}
+
+impl Scenarios {
+    /// One scenario: the plain plan.
+    pub fn one(goal: &[f64; N]) -> Self {
+        let mut g = [[0.0; N]; MAX_SCENARIOS];
+        g[0] = *goal;
+        Self {
+            n: 1,
+            goal: g,
+            p: [1.0, 0.0, 0.0, 0.0, 0.0],
+            shared: N,
+        }
     }
 }
 
@@ -308,5 +403,85 @@ mod tests {
         // A bang-bang move of 50 um at 5 mm/s^2 takes 0.2 s; centred on the
         // step the error stays below ~25 um.
         assert!(worst < 30.0, "worst error {worst} um");
+    }
+
+    /// Drives the planner's own robot model towards `truth`, planning on
+    /// `believed(t, tt)` (the goal at `tt` as believed at `t`), with a tree
+    /// of the change from now scaled by `1 -+ spread` (0: the plain plan).
+    fn track_belief(
+        truth: &dyn Fn(f64) -> f64,
+        believed: &dyn Fn(f64, f64) -> f64,
+        spread: f64,
+    ) -> f64 {
+        let m = model();
+        let mut p = Planner::new(m);
+        let (mut z, mut v) = (truth(0.0), 0.0);
+        let d = p.delay_steps();
+        let mut sent: Vec<f64> = vec![0.0; d];
+        let (mut worst, mut t) = (0.0f64, 0.0);
+        while t < 2.0 {
+            let g: [f64; N] = std::array::from_fn(|k| believed(t, t + (k + 1) as f64 * m.dt_s));
+            let mut sc = Scenarios::one(&g);
+            if spread > 0.0 {
+                let now = believed(t, t);
+                sc.p[0] = 2.0;
+                sc.shared = 10;
+                for f in [1.0 - spread, 1.0 + spread] {
+                    sc.goal[sc.n] = g.map(|x| now + f * (x - now));
+                    sc.p[sc.n] = 1.0;
+                    sc.n += 1;
+                }
+            }
+            let pending = &sent[sent.len() - d..];
+            let u = p.plan_tree(z, v, pending, *sent.last().unwrap(), &sc);
+            sent.push(u);
+            let c = sent[sent.len() - 1 - d];
+            let v1 = p.robot_step(v, c);
+            z += m.dt_s * 0.5 * (v + v1);
+            v = v1;
+            t += m.dt_s;
+            worst = worst.max((z - truth(t)).abs());
+        }
+        worst
+    }
+
+    /// A fast 100 um stroke at 1 s (faster than the robot can follow from
+    /// rest); `size` scales it.
+    fn stroke(size: f64, t: f64) -> f64 {
+        let x = ((t - 0.8) / 0.6).clamp(0.0, 1.0);
+        size * 50.0 * (1.0 - (std::f64::consts::TAU * x).cos())
+    }
+
+    #[test]
+    fn a_tree_leans_towards_a_stroke_the_robot_could_not_catch() {
+        // The expected 100 um stroke needs the full acceleration; one 40 %
+        // larger, known only 0.1 s into it, cannot be caught from behind
+        // once the plan has committed to the expected one. The tree weighs
+        // the larger scenario (which the limit makes costly) more than the
+        // smaller one (which the robot can shed): it starts earlier.
+        let worst = |size: f64, spread: f64| {
+            let truth = |t: f64| stroke(size, t);
+            let believed = |t: f64, tt: f64| stroke(if t < 0.9 { 1.0 } else { size }, tt);
+            track_belief(&truth, &believed, spread)
+        };
+        let (plain, tree) = (worst(1.4, 0.0), worst(1.4, 0.6));
+        assert!(tree < 0.8 * plain, "tree {tree:.2} um, plain {plain:.2} um");
+        // The price, where the expected stroke was right (0.5 um plain):
+        // docs/control.md, section 3.
+        let right = worst(1.0, 0.6);
+        assert!(right < 8.0, "{right:.2} um");
+    }
+
+    #[test]
+    fn a_tree_without_a_binding_limit_follows_the_expected_goal() {
+        // A slow sinusoid never meets the acceleration limit: the tree's
+        // scenarios, symmetric about the expected goal, change nothing.
+        let goal = |t: f64| 100.0 * (std::f64::consts::TAU * t / 5.0).sin();
+        let plain = track_belief(&goal, &|_, tt| goal(tt), 0.0);
+        let tree = track_belief(&goal, &|_, tt| goal(tt), 0.6);
+        assert!(
+            (tree - plain).abs() < 0.05,
+            "tree {tree:.3}, plain {plain:.3}"
+        );
     }
 }

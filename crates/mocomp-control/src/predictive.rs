@@ -24,7 +24,7 @@
 //!   registration drifts.
 
 use crate::estimator::{EstimatorParams, RetinaEstimator};
-use crate::planner::{Planner, PlannerModel, PLAN_STEPS};
+use crate::planner::{Planner, PlannerModel, Scenarios, PLAN_STEPS};
 use crate::{check, ControlError, Controller};
 use mocomp_core::{TipPosition, TipVelocity, UM_PER_MM};
 use mocomp_perception::ScanMeasurement;
@@ -97,6 +97,16 @@ pub struct PredictiveParams {
     /// model its predictions jump (physio-seated seed 11 engaged among
     /// such handovers and chased a 100 um beat that never came).
     pub engage_settled_scans: u32,
+    /// Planner scenario tree (`Planner::plan_tree`): besides the expected
+    /// goal, plan for the predicted change from now scaled by `1 +- this`
+    /// (0: off).
+    pub plan_scenario_scale: f64,
+    /// Planner scenario tree: also plan for the expected path run this
+    /// much faster and slower, relative (0: off).
+    pub plan_scenario_rate: f64,
+    /// Planner scenario tree: steps common to all scenarios, s (the
+    /// time until the next scan can tell them apart).
+    pub plan_shared_s: f64,
 }
 
 impl Default for PredictiveParams {
@@ -124,6 +134,9 @@ impl Default for PredictiveParams {
             plan_accel_cost_um2: 0.1,
             engage_quiet_s: 0.15,
             engage_settled_scans: 5,
+            plan_scenario_scale: 0.6,
+            plan_scenario_rate: 0.2,
+            plan_shared_s: 0.1,
         }
     }
 }
@@ -183,6 +196,19 @@ impl PredictiveParams {
         check("controller.robot_tau_s", self.robot_tau_s, 1e-3, 1.0)?;
         check("controller.plan_trust_s", self.plan_trust_s, 0.01, 10.0)?;
         check("controller.engage_quiet_s", self.engage_quiet_s, 0.0, 1.0)?;
+        check(
+            "controller.plan_scenario_scale",
+            self.plan_scenario_scale,
+            0.0,
+            1.0,
+        )?;
+        check(
+            "controller.plan_scenario_rate",
+            self.plan_scenario_rate,
+            0.0,
+            0.5,
+        )?;
+        check("controller.plan_shared_s", self.plan_shared_s, 0.0, 1.0)?;
         check(
             "controller.engage_settled_scans",
             self.engage_settled_scans as f64,
@@ -446,28 +472,82 @@ impl PredictiveController {
     /// the integral term and the limits; `None` without a prediction.
     fn planned(&mut self, now_s: f64, z_robot: f64, k: f64) -> Option<f64> {
         let dt = self.p.command_period_s;
-        let mut goal = [0.0; PLAN_STEPS];
+        let mut sc = Scenarios::one(&[0.0; PLAN_STEPS]);
         if !self
             .est
-            .predict_path(now_s, dt, self.p.coast_sd_max_um, &mut goal)
+            .predict_path(now_s, dt, self.p.coast_sd_max_um, &mut sc.goal[0])
         {
             return None;
         }
-        for g in goal.iter_mut() {
+        for g in sc.goal[0].iter_mut() {
             *g -= k;
         }
+        self.add_scenarios(now_s, k, &mut sc);
         let d = self.planner.delay_steps();
         let mut pending = [0.0; PLAN_STEPS];
         for (i, p) in pending.iter_mut().enumerate().take(d) {
             *p = self.command_at(now_s + dt * i as f64);
         }
-        Some(self.planner.plan(
+        Some(self.planner.plan_tree(
             z_robot,
             self.model_v_um_per_s,
             &pending[..d],
             self.last_cmd_um_per_s,
-            &goal,
+            &sc,
         ))
+    }
+
+    /// Adds the scenario tree's other goals around the expected one,
+    /// `sc.goal[0]` (see `plan_scenario_scale`, `plan_scenario_rate`).
+    fn add_scenarios(&self, now_s: f64, k: f64, sc: &mut Scenarios) {
+        let (scale, rate) = (self.p.plan_scenario_scale, self.p.plan_scenario_rate);
+        if scale <= 0.0 && rate <= 0.0 {
+            return;
+        }
+        let Some((r_now, _)) = self.est.predict(now_s) else {
+            return;
+        };
+        let g_now = r_now - k;
+        let dt = self.p.command_period_s;
+        sc.p[0] = 2.0;
+        sc.shared = ((self.p.plan_shared_s / dt).round() as usize).max(1);
+        if scale > 0.0 {
+            for f in [1.0 - scale, 1.0 + scale] {
+                let s = sc.n;
+                sc.goal[s] = sc.goal[0];
+                for g in sc.goal[s].iter_mut() {
+                    *g = g_now + f * (*g - g_now);
+                }
+                sc.p[s] = 1.0;
+                sc.n += 1;
+            }
+        }
+        if rate > 0.0 {
+            // The same path run faster or slower: the beat's rate is the
+            // least certain part of a heartbeat's prediction, and its
+            // error grows with the horizon.
+            let g0 = sc.goal[0];
+            let at = |q: f64| -> f64 {
+                // Step q of the expected path (q = -1: now), held at the end.
+                if q <= -1.0 {
+                    return g_now;
+                }
+                let q = q.min((PLAN_STEPS - 1) as f64);
+                let i = q.floor();
+                let f = q - i;
+                let lo = if i < 0.0 { g_now } else { g0[i as usize] };
+                let hi = g0[((i + 1.0) as usize).min(PLAN_STEPS - 1)];
+                lo + f * (hi - lo)
+            };
+            for f in [1.0 - rate, 1.0 + rate] {
+                let s = sc.n;
+                for (k, g) in sc.goal[s].iter_mut().enumerate() {
+                    *g = at((k + 1) as f64 * f - 1.0);
+                }
+                sc.p[s] = 1.0;
+                sc.n += 1;
+            }
+        }
     }
 
     /// The velocity command at `now_s`.

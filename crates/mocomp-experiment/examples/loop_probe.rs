@@ -68,6 +68,14 @@ fn main() {
     if let Some(v) = std::env::var("QUIET").ok().and_then(|s| s.parse().ok()) {
         p.engage_quiet_s = v;
     }
+    // The planner's scenario tree (`SCALE`, `RATE`: plan_scenario_scale,
+    // plan_scenario_rate).
+    if let Some(v) = std::env::var("SCALE").ok().and_then(|s| s.parse().ok()) {
+        p.plan_scenario_scale = v;
+    }
+    if let Some(v) = std::env::var("RATE").ok().and_then(|s| s.parse().ok()) {
+        p.plan_scenario_rate = v;
+    }
     cfg.controller = mocomp_experiment::ControllerConfig::Predictive(Box::new(p));
     let est = mocomp_control::RetinaEstimator::new(p.estimator).expect("estimator");
     run_observed(&cfg, &BuiltinSegmenters, &mut Print { est }, &mut |_| {}).expect("run");
