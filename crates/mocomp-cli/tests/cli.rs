@@ -360,6 +360,16 @@ fn bad_controller_and_supervisor_values_exit_2() {
         ("plan_trust_s = 0.2", "plan_trust_s = -1.0", "plan_trust_s"),
         ("robot_tau_s = 0.03", "robot_tau_s = nan", "robot_tau_s"),
         (
+            "plan_scenario_scale = 0.6",
+            "plan_scenario_scale = 1.5",
+            "plan_scenario_scale",
+        ),
+        (
+            "plan_scenario_rate = 0.2",
+            "plan_scenario_rate = nan",
+            "plan_scenario_rate",
+        ),
+        (
             "pulse_rate_psd = 0.3",
             "pulse_rate_psd = -0.3",
             "pulse_rate_psd",

@@ -276,10 +276,12 @@ impl Scenarios {
     pub fn one(goal: &[f64; N]) -> Self {
         let mut g = [[0.0; N]; MAX_SCENARIOS];
         g[0] = *goal;
+        let mut p = [0.0; MAX_SCENARIOS];
+        p[0] = 1.0;
         Self {
             n: 1,
             goal: g,
-            p: [1.0, 0.0, 0.0, 0.0, 0.0],
+            p,
             shared: N,
         }
     }

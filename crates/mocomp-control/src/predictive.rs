@@ -541,8 +541,8 @@ impl PredictiveController {
             };
             for f in [1.0 - rate, 1.0 + rate] {
                 let s = sc.n;
-                for (k, g) in sc.goal[s].iter_mut().enumerate() {
-                    *g = at((k + 1) as f64 * f - 1.0);
+                for (j, g) in sc.goal[s].iter_mut().enumerate() {
+                    *g = at((j + 1) as f64 * f - 1.0);
                 }
                 sc.p[s] = 1.0;
                 sc.n += 1;
