@@ -534,8 +534,7 @@ pub fn node(a: &NodeArgs) -> Result<()> {
                     Ok(i) => i,
                     Err(e) => {
                         problems.report(&who, "undecodable image", &e.to_string());
-                        group.clear();
-                        align.lost(None);
+                        align.lost(&mut group, None);
                         continue;
                     }
                 };
@@ -554,14 +553,12 @@ pub fn node(a: &NodeArgs) -> Result<()> {
                                 g.rows
                             ),
                         );
-                        group.clear();
-                        align.lost(Some(stamp));
+                        align.lost(&mut group, Some(stamp));
                         continue;
                     }
                     Err(e) => {
                         problems.report(&who, "bad image", &format!("{e}; B5-scan dropped"));
-                        group.clear();
-                        align.lost(Some(stamp));
+                        align.lost(&mut group, Some(stamp));
                         continue;
                     }
                 };
@@ -577,8 +574,7 @@ pub fn node(a: &NodeArgs) -> Result<()> {
                                 stamp - last
                             ),
                         );
-                        group.clear();
-                        align.lost(Some(last));
+                        align.lost(&mut group, Some(last));
                     }
                 }
                 if !align.admit(stamp, group.is_empty()) {
@@ -758,10 +754,12 @@ impl FrameAlign {
         self.aligned
     }
 
-    /// A B-scan was lost or dropped: wait for the next frame. `last_s`:
-    /// the stamp of the last B-scan before the next one, if known (else the
-    /// next B-scan's gap says nothing: it may span the lost one).
-    fn lost(&mut self, last_s: Option<f64>) {
+    /// A B-scan was lost or dropped: the partial B5-scan in `group` is
+    /// dropped and grouping waits for the next frame. `last_s`: the stamp
+    /// of the last B-scan before the next one, if known (else the next
+    /// B-scan's gap says nothing: it may span the lost one).
+    fn lost<T>(&mut self, group: &mut Vec<T>, last_s: Option<f64>) {
+        group.clear();
         self.aligned = false;
         self.last_s = last_s;
     }
@@ -1246,7 +1244,7 @@ mod tests {
         }
         assert_eq!(firsts, [(1, 0), (2, 0)], "joined mid-frame");
         // B-scan 2 of frame 3 lost: the rest of the frame is skipped.
-        al.lost(None);
+        al.lost(&mut Vec::<()>::new(), None);
         let admitted: Vec<bool> = [(3, 3), (3, 4), (4, 0), (4, 1)]
             .iter()
             .map(|&(f, b)| al.admit(stamp(f, b), true))

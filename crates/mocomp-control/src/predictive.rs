@@ -470,7 +470,7 @@ impl PredictiveController {
 
     /// The planner's command (um/s) towards the goal `r(t) - k`, before
     /// the integral term and the limits; `None` without a prediction.
-    fn planned(&mut self, now_s: f64, z_robot: f64, k: f64) -> Option<f64> {
+    fn planned(&mut self, now_s: f64, z_robot: f64, k: f64, r_now: f64) -> Option<f64> {
         let dt = self.p.command_period_s;
         let mut sc = Scenarios::one(&[0.0; PLAN_STEPS]);
         if !self
@@ -482,7 +482,7 @@ impl PredictiveController {
         for g in sc.goal[0].iter_mut() {
             *g -= k;
         }
-        self.add_scenarios(now_s, k, &mut sc);
+        self.add_scenarios(r_now - k, &mut sc);
         let d = self.planner.delay_steps();
         let mut pending = [0.0; PLAN_STEPS];
         for (i, p) in pending.iter_mut().enumerate().take(d) {
@@ -498,16 +498,13 @@ impl PredictiveController {
     }
 
     /// Adds the scenario tree's other goals around the expected one,
-    /// `sc.goal[0]` (see `plan_scenario_scale`, `plan_scenario_rate`).
-    fn add_scenarios(&self, now_s: f64, k: f64, sc: &mut Scenarios) {
+    /// `sc.goal[0]`, from the goal now, `g_now` (see `plan_scenario_scale`,
+    /// `plan_scenario_rate`).
+    fn add_scenarios(&self, g_now: f64, sc: &mut Scenarios) {
         let (scale, rate) = (self.p.plan_scenario_scale, self.p.plan_scenario_rate);
         if scale <= 0.0 && rate <= 0.0 {
             return;
         }
-        let Some((r_now, _)) = self.est.predict(now_s) else {
-            return;
-        };
-        let g_now = r_now - k;
         let dt = self.p.command_period_s;
         sc.p[0] = 2.0;
         sc.shared = ((self.p.plan_shared_s / dt).round() as usize).max(1);
@@ -606,7 +603,7 @@ impl PredictiveController {
                     vz_mm_per_s: self.last_cmd_um_per_s / UM_PER_MM,
                 };
             }
-            let Some(u) = self.planned(now_s, z_robot, k) else {
+            let Some(u) = self.planned(now_s, z_robot, k, r_now) else {
                 return self.stop(now_s);
             };
             // The plan assumed a full step since the last command; after a
