@@ -74,6 +74,18 @@ fn record_then_replay_gives_identical_commands() {
         assert_eq!(r["report"]["max_abs_diff_mm_per_s"].as_f64(), Some(0.0));
         assert_eq!(r["complete"].as_bool(), Some(true));
         assert!(r["report"]["scans"].as_u64().unwrap() >= 15, "{r}");
+        // The predictive controller gets each B-scan's sample as it is
+        // processed (pipeline.stream_bscans, on by default), and replay
+        // hands them over as recorded; the paper's compares whole scans.
+        let streamed = r["report"]["bscans_reused"].as_u64().unwrap();
+        if controller == "predictive" {
+            assert!(
+                streamed >= 4 * 15,
+                "{controller}: {streamed} B-scan samples: {r}"
+            );
+        } else {
+            assert_eq!(streamed, 0, "{r}");
+        }
         assert!(stdout(&o).contains("(100.0%)"), "{}", stdout(&o));
         // Another controller on the same scans gives other commands.
         if controller == "predictive" {

@@ -457,6 +457,18 @@ pub struct RetinaEstimator {
     /// scan, if all its samples were accepted. Kept, not evaluated: it is
     /// asked for once per anchoring, not per scan.
     before_last: Option<(usize, [f64; N], f64, RetinaObservation)>,
+    /// Samples of the scan now being acquired that were fused ahead of it
+    /// ([`RetinaEstimator::fuse_early`]): per B-scan slot its time and
+    /// whether it was accepted.
+    early: [Option<(f64, bool)>; MAX_BSCANS],
+    /// The bank as the last whole scan left it (mean states, time, model in
+    /// use), kept at the first early sample so that the scan still scores
+    /// the models on the prediction they made before it.
+    early_from: Option<([[f64; N]; MODELS], f64, usize)>,
+    /// An early sample left a filter non-finite: re-initialise at the scan.
+    early_pending_init: bool,
+    /// Time of the newest sample as the last whole scan left it.
+    t_scan_s: f64,
 }
 
 impl RetinaEstimator {
@@ -518,6 +530,10 @@ impl RetinaEstimator {
             scored: 0,
             updates: 0,
             before_last: None,
+            early: [None; MAX_BSCANS],
+            early_from: None,
+            early_pending_init: false,
+            t_scan_s: f64::NAN,
         })
     }
 
@@ -542,6 +558,14 @@ impl RetinaEstimator {
         self.pulse_age = 0;
         self.scored = 0;
         self.before_last = None;
+        self.clear_early();
+        self.t_scan_s = f64::NAN;
+    }
+
+    fn clear_early(&mut self) {
+        self.early = [None; MAX_BSCANS];
+        self.early_from = None;
+        self.early_pending_init = false;
     }
 
     /// Whether the filter has been initialised.
@@ -574,9 +598,15 @@ impl RetinaEstimator {
         (self.score[self.best] * norm).sqrt() <= self.p.lock_rms_um
     }
 
-    /// Time of the latest sample used.
+    /// Time of the latest sample used (fused early or with its scan).
     pub fn time_s(&self) -> f64 {
         self.t_s
+    }
+
+    /// Time of the newest sample of the last whole scan
+    /// ([`RetinaEstimator::update`]); samples fused early do not move it.
+    pub fn scan_time_s(&self) -> f64 {
+        self.t_scan_s
     }
 
     /// The models' current likelihood scores (lower is better): kinematic
@@ -692,22 +722,110 @@ impl RetinaEstimator {
         x.iter().all(|v| v.is_finite()) && x[3] >= tau / hi && x[3] <= tau / lo
     }
 
+    /// Fuses one sample of B-scan `b` at `t` (not before the filter's
+    /// time) into every model; returns whether it was accepted and whether
+    /// a series or kinematic filter went non-finite (re-initialise).
+    fn fuse(&mut self, b: usize, t: f64, z: f64) -> (bool, bool) {
+        let Some(kfs) = self.kf.as_mut() else {
+            return (false, false);
+        };
+        let r = self.p.meas_sd_um.powi(2);
+        let gate = self.p.gate_sigmas;
+        // A sample is an outlier only if every model finds it implausible
+        // (beyond `gate_sigmas` SDs and `gate_floor_um`): a wrongly
+        // segmented scan then steers no model, while a fast true motion
+        // that one model did not expect is still followed.
+        let dt = t - self.t_s;
+        let mut ok = false;
+        let mut pending_init = false;
+        let active = self.pulse_active;
+        for (i, kf) in kfs.iter_mut().enumerate() {
+            if i == PULSE && !active {
+                continue;
+            }
+            let m = &self.models[i];
+            kf.predict(m, dt);
+            let nu = z - m.meas(&kf.x, b);
+            let sd = kf.innovation_sd(&m.h(&kf.x, b), r);
+            if nu.is_finite() && (nu.abs() <= gate * sd || nu.abs() <= self.p.gate_floor_um) {
+                ok = true;
+            }
+        }
+        for (i, kf) in kfs.iter_mut().enumerate() {
+            if i == PULSE && !active {
+                continue;
+            }
+            if ok {
+                let m = &self.models[i];
+                let nu = z - m.meas(&kf.x, b);
+                kf.update_linearised(&m.h(&kf.x, b), nu, r);
+            }
+            if i == PULSE {
+                kf.x[2] = kf.x[2].rem_euclid(std::f64::consts::TAU);
+                if !Self::pulse_sane(&kf.x) || !kf.is_finite() {
+                    // Lost the beat: drop it until it is seeded again.
+                    self.pulse_active = false;
+                    self.score[PULSE] = f64::INFINITY;
+                }
+            } else if !kf.is_finite() {
+                pending_init = true;
+            }
+        }
+        self.t_s = t;
+        (ok, pending_init)
+    }
+
+    /// Fuses one B-scan's sample as soon as that B-scan is processed,
+    /// before the rest of its B5-scan (`b`: its slot, `t_s`: its
+    /// acquisition time). The scan-level work (scoring, model choice,
+    /// seeding, re-acquisition) waits for [`RetinaEstimator::update`] with
+    /// the whole scan, which skips the samples fused here. Returns whether
+    /// the sample was fused: not before the filter is initialised, not out
+    /// of order, not a non-finite value.
+    pub fn fuse_early(&mut self, b: usize, t_s: f64, z_um: f64) -> bool {
+        let Some(kfs) = self.kf.as_ref() else {
+            return false;
+        };
+        if b >= MAX_BSCANS || !t_s.is_finite() || !z_um.is_finite() || t_s < self.t_s {
+            return false;
+        }
+        if self.early_from.is_none() {
+            let mut x = [[0.0; N]; MODELS];
+            for (xi, ki) in x.iter_mut().zip(kfs) {
+                *xi = ki.x;
+            }
+            self.early_from = Some((x, self.t_s, self.best));
+        }
+        let (ok, bad) = self.fuse(b, t_s, z_um);
+        self.early_pending_init |= bad;
+        self.early[b] = Some((t_s, ok));
+        true
+    }
+
     /// Folds in one scan's samples (in acquisition order).
     pub fn update(&mut self, obs: &RetinaObservation) -> ScanUpdate {
         let mut u = ScanUpdate::default();
         self.updates += 1;
-        self.before_last = self
-            .kf
+        // The bank before this scan: as the last whole scan left it, also
+        // when some of this scan's samples were fused early.
+        let from = self.early_from.take().or_else(|| {
+            self.kf.as_ref().map(|k| {
+                let mut x = [[0.0; N]; MODELS];
+                for (xi, ki) in x.iter_mut().zip(k) {
+                    *xi = ki.x;
+                }
+                (x, self.t_s, self.best)
+            })
+        });
+        self.before_last = from
             .as_ref()
-            .map(|k| (self.best, k[self.best].x, self.t_s, *obs));
+            .map(|(x, t, best)| (*best, x[*best], *t, *obs));
         let r = self.p.meas_sd_um.powi(2);
         let lambda = self.p.score_forgetting;
-        let gate = self.p.gate_sigmas;
-        let mut pending_init = false;
         // Score each model on the prediction it made at the previous scan
         // for `score_horizon_s` ahead (the horizon that matters for control
         // and coasting), against this scan's sample closest to that time.
-        if let (Some(kfs), Some(t_target)) = (self.kf.as_ref(), self.score_at_s.take()) {
+        if let (Some((xs, t_from, _)), Some(t_target)) = (from.as_ref(), self.score_at_s.take()) {
             let best = obs
                 .samples()
                 .min_by(|a, b| (a.1 - t_target).abs().total_cmp(&(b.1 - t_target).abs()));
@@ -715,11 +833,11 @@ impl RetinaEstimator {
                 // Each model's prediction, made from its state at the
                 // previous scan, for this sample's own time and B-scan.
                 let mut err = [f64::INFINITY; MODELS];
-                for (i, kf) in kfs.iter().enumerate() {
+                for (i, x0) in xs.iter().enumerate() {
                     if i == PULSE && !self.pulse_active {
                         continue;
                     }
-                    let x = kf.propagated(&self.models[i], (t - self.t_s).max(0.0));
+                    let x = crate::kalman::propagate(&self.models[i], x0, (t - t_from).max(0.0));
                     let e = self.models[i].meas(&x, b) - z;
                     err[i] = if e.is_finite() {
                         e.abs()
@@ -743,64 +861,39 @@ impl RetinaEstimator {
                 }
             }
         }
+        let mut pending_init = std::mem::take(&mut self.early_pending_init);
         for (b, t, z, _cols) in obs.samples() {
-            let Some(kfs) = self.kf.as_mut() else {
+            if let Some((te, ok)) = self.early[b] {
+                if te == t {
+                    // Fused ahead of its scan.
+                    if ok {
+                        u.accepted += 1;
+                    } else {
+                        u.rejected += 1;
+                    }
+                    continue;
+                }
+            }
+            if self.kf.is_none() {
                 self.init(t, b, z);
                 u.initialised = true;
                 u.accepted += 1;
                 continue;
-            };
+            }
             if t < self.t_s {
                 // Out of order (should not happen): ignore the sample.
                 u.rejected += 1;
                 continue;
             }
-            // A sample is an outlier only if every model finds it
-            // implausible (beyond `gate_sigmas` SDs and `gate_floor_um`):
-            // a wrongly segmented scan then steers no model, while a fast
-            // true motion that one model did not expect is still followed.
-            let dt = t - self.t_s;
-            let mut ok = false;
-            let active = self.pulse_active;
-            for (i, kf) in kfs.iter_mut().enumerate() {
-                if i == PULSE && !active {
-                    continue;
-                }
-                let m = &self.models[i];
-                kf.predict(m, dt);
-                let nu = z - m.meas(&kf.x, b);
-                let sd = kf.innovation_sd(&m.h(&kf.x, b), r);
-                if nu.is_finite() && (nu.abs() <= gate * sd || nu.abs() <= self.p.gate_floor_um) {
-                    ok = true;
-                }
-            }
-            for (i, kf) in kfs.iter_mut().enumerate() {
-                if i == PULSE && !active {
-                    continue;
-                }
-                if ok {
-                    let m = &self.models[i];
-                    let nu = z - m.meas(&kf.x, b);
-                    kf.update_linearised(&m.h(&kf.x, b), nu, r);
-                }
-                if i == PULSE {
-                    kf.x[2] = kf.x[2].rem_euclid(std::f64::consts::TAU);
-                    if !Self::pulse_sane(&kf.x) || !kf.is_finite() {
-                        // Lost the beat: drop it until it is seeded again.
-                        self.pulse_active = false;
-                        self.score[PULSE] = f64::INFINITY;
-                    }
-                } else if !kf.is_finite() {
-                    pending_init = true;
-                }
-            }
-            self.t_s = t;
+            let (ok, bad) = self.fuse(b, t, z);
+            pending_init |= bad;
             if ok {
                 u.accepted += 1;
             } else {
                 u.rejected += 1;
             }
         }
+        self.early = [None; MAX_BSCANS];
         if u.rejected > 0 || u.initialised {
             self.before_last = None;
         }
@@ -865,6 +958,7 @@ impl RetinaEstimator {
             }
             u.initialised = !first;
         }
+        self.t_scan_s = self.t_s;
         u
     }
 
@@ -1148,6 +1242,57 @@ mod tests {
         assert!(
             e < 2.5,
             "0.1 s-ahead change error {e:.2} um RMS (holding: {h:.2})"
+        );
+    }
+
+    /// Samples fused as their B-scans are processed, then the whole scan:
+    /// the same bank, bit for bit, as the whole scan alone (the same
+    /// fusions in the same order; the scan still scores, chooses and
+    /// seeds), whether all, some or none of a scan's samples came early; a
+    /// wrong scan's samples are rejected early as they would be whole.
+    #[test]
+    fn samples_fused_early_leave_the_bank_as_the_whole_scan_does() {
+        let wave = |t: f64| {
+            let ph = std::f64::consts::TAU * t / 0.97;
+            81.0 * (0.8 * ph.sin() + 0.3 * (2.0 * ph - 0.6).sin()) + 20.0 * (t / 0.8).sin()
+        };
+        let offsets = [0.0, 2.0, -1.5, 3.0, 0.5];
+        let mut whole = RetinaEstimator::new(EstimatorParams::default()).unwrap();
+        let mut early = RetinaEstimator::new(EstimatorParams::default()).unwrap();
+        let mut rng = Rng::new(4);
+        let mut t0 = 0.0;
+        let (mut fused, mut rejected) = (0, 0);
+        for k in 0..300 {
+            let mut o = obs(t0, &wave, &offsets, &mut rng);
+            if k == 250 {
+                for v in o.dz_um.iter_mut() {
+                    *v += 300.0; // a wrongly segmented scan
+                }
+            }
+            // Scan k: its first `k % 6` samples arrive early (5: all).
+            for (b, t, z, _) in o.samples().take(k % 6) {
+                fused += early.fuse_early(b, t, z) as usize;
+                assert!(early.time_s() == t || !early.is_ready());
+                assert_eq!(early.scan_time_s(), whole.scan_time_s());
+            }
+            let (uw, ue) = (whole.update(&o), early.update(&o));
+            assert_eq!(uw, ue, "scan {k}");
+            rejected += (k == 250) as usize * ue.rejected as usize;
+            assert_eq!(whole.model_in_use(), early.model_in_use(), "scan {k}");
+            assert_eq!(whole.scores(), early.scores(), "scan {k}");
+            let t = o.t_s[4] + 0.05;
+            assert_eq!(whole.predict(t), early.predict(t), "scan {k}");
+            assert_eq!(
+                whole.surprise_at(t - 0.06, 0.02),
+                early.surprise_at(t - 0.06, 0.02)
+            );
+            t0 += 0.1 + 0.03 * rng.range(0.0, 1.0);
+        }
+        assert!(fused > 600, "{fused} samples fused early");
+        assert_eq!(rejected, 5, "the wrong scan's samples");
+        assert!(
+            whole.model_in_use() >= KINEMATIC_MODELS,
+            "a heartbeat model predicts"
         );
     }
 

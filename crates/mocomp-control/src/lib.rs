@@ -48,6 +48,18 @@ pub trait Controller: Send {
     /// Sees a processed scan while another controller (the insertion)
     /// drives, so that estimators stay warm. Default: ignore it.
     fn observe(&mut self, _now_s: f64, _m: &ScanMeasurement, _robot: Option<TipPosition>) {}
+    /// One B-scan's retinal displacement sample (slot `b`, acquired at
+    /// `t_s`), processed at `now_s` before the rest of its B5-scan, which
+    /// still follows through [`Controller::on_scan`] or
+    /// [`Controller::observe`] with all its samples. A controller that
+    /// predicts the motion gets younger data; default: ignore it (the
+    /// paper's rule compares whole scans).
+    fn observe_bscan(&mut self, _now_s: f64, _b: usize, _t_s: f64, _dz_um: f64) {}
+    /// Whether it uses [`Controller::observe_bscan`] (a pipeline streams
+    /// B-scans only for a controller that does).
+    fn uses_bscans(&self) -> bool {
+        false
+    }
     /// Called at the robot command rate between scans; `None` keeps the
     /// last command (the paper's controller only acts per scan).
     fn on_tick(&mut self, _now_s: f64, _robot: Option<TipPosition>) -> Option<TipVelocity> {

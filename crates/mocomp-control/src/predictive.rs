@@ -695,7 +695,7 @@ impl Controller for PredictiveController {
         m: &ScanMeasurement,
         robot: Option<TipPosition>,
     ) -> TipVelocity {
-        let t_prev = self.est.time_s();
+        let t_prev = self.est.scan_time_s();
         self.observe(now_s, m, robot);
         if self.anchor_um.is_some() && self.outer_ref.is_none() {
             self.outer_ref = match m.relative_depth {
@@ -703,7 +703,7 @@ impl Controller for PredictiveController {
                 _ => m.tip_distance_um().map(OuterRef::Distance),
             };
         }
-        let dt = self.est.time_s() - t_prev;
+        let dt = self.est.scan_time_s() - t_prev;
         self.outer_loop(m, if dt.is_finite() { dt } else { 0.0 });
         self.command(now_s, robot)
     }
@@ -734,6 +734,14 @@ impl Controller for PredictiveController {
                 }
             }
         }
+    }
+
+    fn observe_bscan(&mut self, _now_s: f64, b: usize, t_s: f64, dz_um: f64) {
+        self.est.fuse_early(b, t_s, dz_um);
+    }
+
+    fn uses_bscans(&self) -> bool {
+        true
     }
 
     fn on_tick(&mut self, now_s: f64, robot: Option<TipPosition>) -> Option<TipVelocity> {

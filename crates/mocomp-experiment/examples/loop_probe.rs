@@ -31,6 +31,17 @@ impl LoopObserver for Print {
                 samples.join(" ")
             );
         }
+        if let LoopEvent::Bscan {
+            t_s,
+            b,
+            sample_t_s,
+            dz_um,
+            ..
+        } = e
+        {
+            self.est.fuse_early(*b, *sample_t_s, *dz_um);
+            println!("bscan {t_s:.3} {b}:{sample_t_s:.3}:{dz_um:.2}");
+        }
         match e {
             LoopEvent::Tick {
                 t_s,
@@ -76,6 +87,8 @@ fn main() {
     if let Some(v) = std::env::var("RATE").ok().and_then(|s| s.parse().ok()) {
         p.plan_scenario_rate = v;
     }
+    // `STREAM=1`: B-scans stream through the pipeline.
+    cfg.pipeline.stream_bscans |= std::env::var("STREAM").is_ok_and(|v| v == "1");
     cfg.controller = mocomp_experiment::ControllerConfig::Predictive(Box::new(p));
     let est = mocomp_control::RetinaEstimator::new(p.estimator).expect("estimator");
     run_observed(&cfg, &BuiltinSegmenters, &mut Print { est }, &mut |_| {}).expect("run");

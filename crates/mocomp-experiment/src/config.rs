@@ -40,6 +40,9 @@ pub struct ExperimentConfig {
     /// Digital-twin parameters (all defaulted; see docs/twin.md).
     #[serde(default)]
     pub twin: TwinSpec,
+    /// How the processing pipeline takes the scans in.
+    #[serde(default)]
+    pub pipeline: PipelineConfig,
     /// Output sampling.
     #[serde(default)]
     pub output: OutputConfig,
@@ -281,6 +284,31 @@ pub enum UnetMode {
     /// The real-time band at full lateral resolution (every A-scan): for
     /// nets trained on full-width scans, such as the authors'.
     Band,
+}
+
+/// The processing pipeline.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct PipelineConfig {
+    /// Segment and register each B-scan as soon as it is acquired, and
+    /// hand its retinal sample to the controller then (each B-scan takes
+    /// `twin.timing.processing_s / n_bscans` of the pipeline), instead of
+    /// only when the whole B5-scan is processed. The B5-scan's measurement
+    /// (median ILM, tip, quality) still comes at the batch time. Only for a
+    /// controller that uses B-scan samples (the predictive one; the paper's
+    /// compares whole scans and runs as before), and a segmenter that works
+    /// per B-scan (classical, oracle; the UNet places its band crop from
+    /// the whole B5-scan, so with it scans are processed whole). The twin
+    /// runner streams; the ROS node processes whole B5-scans still.
+    pub stream_bscans: bool,
+}
+
+impl Default for PipelineConfig {
+    fn default() -> Self {
+        Self {
+            stream_bscans: true,
+        }
+    }
 }
 
 /// Output sampling.

@@ -12,8 +12,8 @@ pub mod runner;
 pub mod scenes;
 
 pub use config::{
-    ControllerConfig, Engage, ExperimentConfig, FaultConfig, SegmenterConfig, SupervisorConfig,
-    TaskConfig, UnetMode,
+    ControllerConfig, Engage, ExperimentConfig, FaultConfig, PipelineConfig, SegmenterConfig,
+    SupervisorConfig, TaskConfig, UnetMode,
 };
 pub use metrics::Metrics;
 pub use pipeline::{CommandLoop, LoopEvent, LoopObserver, Perception, TrialStart};

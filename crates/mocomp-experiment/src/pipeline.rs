@@ -13,7 +13,7 @@ use crate::config::{ControllerConfig, Engage, ExperimentConfig, TaskConfig};
 use crate::ExperimentError;
 use mocomp_control::{Controller, InsertionController, InsertionState, Reason, Supervisor};
 use mocomp_core::{B5Scan, LabelMap, ScanGeometry, TipPosition, TipVelocity};
-use mocomp_perception::{ScanMeasurement, Segmenter, SurfaceAnalyzer, Surfaces};
+use mocomp_perception::{Corruption, ScanMeasurement, Segmenter, SurfaceAnalyzer, Surfaces};
 use serde::{Deserialize, Serialize};
 
 /// What the robot is doing.
@@ -52,6 +52,10 @@ pub struct Perception {
     labels: Vec<LabelMap>,
     surfaces: Surfaces,
     analyzer: SurfaceAnalyzer,
+    /// The B5-scan measured B-scan by B-scan: its sequence number and the
+    /// next B-scan due.
+    stream: Option<(u64, usize)>,
+    scratch: Vec<u8>,
 }
 
 impl Perception {
@@ -65,6 +69,8 @@ impl Perception {
                 .collect(),
             surfaces: Surfaces::new(g.n_bscans, g.a_scans),
             analyzer: SurfaceAnalyzer::new(g, seed),
+            stream: None,
+            scratch: Vec::new(),
         }
     }
 
@@ -75,6 +81,7 @@ impl Perception {
         scan: &B5Scan,
         tamper: &mut dyn FnMut(&mut [LabelMap]) -> bool,
     ) -> Result<(ScanMeasurement, bool), ExperimentError> {
+        self.stream = None;
         self.segmenter
             .segment(scan, &mut self.labels)
             .map_err(|e| ExperimentError::Runtime(e.to_string()))?;
@@ -84,6 +91,71 @@ impl Perception {
             self.analyzer
                 .analyze_timed(&self.surfaces, scan.seq, scan.t_mid_s(), &scan.t_bscan_s);
         Ok((m, tampered))
+    }
+
+    /// Whether B-scans can be measured one at a time as they are acquired
+    /// ([`Perception::measure_bscan`]): the segmenter must say so.
+    pub fn streams(&self) -> bool {
+        self.segmenter.streams()
+    }
+
+    /// Segments and registers B-scan `b` of the B5-scan `scan` under way
+    /// (`b` = 0, 1, .. in order; only `scan.bscans[b]` and
+    /// `scan.t_bscan_s[b]` need to be there yet), with `corrupt` applied to
+    /// its labels (fault injection). Returns its retinal sample
+    /// `(t_s, dz_um)`. [`Perception::finish`] then measures the whole scan
+    /// from the labels made here; the result equals [`Perception::measure`].
+    pub fn measure_bscan(
+        &mut self,
+        scan: &B5Scan,
+        b: usize,
+        corrupt: Option<&Corruption>,
+    ) -> Result<Option<(f64, f64)>, ExperimentError> {
+        let expected = match self.stream {
+            Some((seq, next)) if seq == scan.seq => next,
+            _ => 0,
+        };
+        if b != expected || b >= self.labels.len() {
+            return Err(ExperimentError::Runtime(format!(
+                "B-scan {b} of scan {} out of order (expected B-scan {expected} of {})",
+                scan.seq,
+                self.labels.len()
+            )));
+        }
+        let t_s = *scan.t_bscan_s.get(b).ok_or_else(|| {
+            ExperimentError::Runtime(format!("scan {} has no time for B-scan {b}", scan.seq))
+        })?;
+        if b == 0 {
+            self.analyzer.begin_scan();
+        }
+        let lab = &mut self.labels[b];
+        self.segmenter
+            .segment_bscan(scan, b, lab)
+            .map_err(|e| ExperimentError::Runtime(e.to_string()))?;
+        if let Some(c) = corrupt {
+            c.apply(lab, &mut self.scratch);
+        }
+        self.surfaces.extract_bscan(b, lab);
+        self.stream = Some((scan.seq, b + 1));
+        Ok(self.analyzer.observe_bscan(&self.surfaces, b, t_s))
+    }
+
+    /// Measures the B5-scan whose B-scans all went through
+    /// [`Perception::measure_bscan`].
+    pub fn finish(&mut self, scan: &B5Scan) -> Result<ScanMeasurement, ExperimentError> {
+        match self.stream.take() {
+            Some((seq, next)) if seq == scan.seq && next == self.labels.len() => {}
+            _ => {
+                return Err(ExperimentError::Runtime(format!(
+                    "scan {} finished before all its B-scans were measured",
+                    scan.seq
+                )))
+            }
+        }
+        self.surfaces.extract(&self.labels);
+        self.analyzer
+            .finish_scan(&self.surfaces, scan.seq, scan.t_mid_s())
+            .ok_or_else(|| ExperimentError::Runtime(format!("scan {} was not begun", scan.seq)))
     }
 }
 
@@ -397,6 +469,16 @@ impl CommandLoop {
         Ok(ScanStep { command, inserted })
     }
 
+    /// One B-scan's retinal sample (slot `b`, acquired at `t_s`) reaches
+    /// the controller at `t`, ahead of its B5-scan (a streaming pipeline).
+    /// It changes no command by itself: the controller folds it into its
+    /// estimate, and the next tick or scan acts on it.
+    pub fn on_bscan(&mut self, t: f64, b: usize, t_s: f64, dz_um: f64) {
+        if self.phase != Phase::Done {
+            self.controller.observe_bscan(t, b, t_s, dz_um);
+        }
+    }
+
     /// Whether a between-scan command is due at `t` (advances the schedule).
     pub fn tick_due(&mut self, t: f64) -> bool {
         match self.tick_period_s {
@@ -507,6 +589,17 @@ pub enum LoopEvent {
         /// The controller's predicted retinal displacement (um, downward).
         predicted_um: Option<f64>,
     },
+    /// One B-scan's retinal sample reached the controller ahead of its
+    /// B5-scan (a streaming pipeline, `pipeline.stream_bscans`).
+    Bscan {
+        trial: usize,
+        t_s: f64,
+        /// The B5-scan it belongs to, its slot, and the sample.
+        seq: u64,
+        b: usize,
+        sample_t_s: f64,
+        dz_um: f64,
+    },
     /// A between-scan command (`None`: the task was over, nothing sent).
     Tick {
         trial: usize,
@@ -537,6 +630,7 @@ impl LoopEvent {
         match self {
             LoopEvent::Engage { t_s, .. }
             | LoopEvent::Scan { t_s, .. }
+            | LoopEvent::Bscan { t_s, .. }
             | LoopEvent::Tick { t_s, .. }
             | LoopEvent::EndStep { t_s, .. }
             | LoopEvent::EndInjection { t_s, .. }

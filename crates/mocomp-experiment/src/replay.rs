@@ -27,6 +27,9 @@ pub struct ReplayReport {
     pub measurements_differing: usize,
     /// Tampered (fault-injected) scans, whose recorded measurement was reused.
     pub tampered_reused: usize,
+    /// B-scan samples streamed ahead of their B5-scan, replayed as recorded
+    /// (the B5-scan itself is recorded, and re-measured, only when whole).
+    pub bscans_reused: usize,
     /// First differing command: (t_s, recorded, replayed) Z velocity.
     pub first_difference: Option<(f64, f64, f64)>,
     #[serde(skip)]
@@ -182,6 +185,19 @@ impl<'a> Replayer<'a> {
             }
             LoopEvent::EndInjection { trial, t_s } => {
                 self.state(*trial)?.lp.end_injection(*t_s);
+            }
+            LoopEvent::Bscan {
+                trial,
+                t_s,
+                b,
+                sample_t_s,
+                dz_um,
+                ..
+            } => {
+                self.state(*trial)?
+                    .lp
+                    .on_bscan(*t_s, *b, *sample_t_s, *dz_um);
+                self.report.bscans_reused += 1;
             }
             LoopEvent::Supervisor { .. } => {}
         }

@@ -16,7 +16,7 @@ use mocomp_control::{
 };
 use mocomp_core::{B5Scan, LabelMap, Rng, ScanSource, TipPosition, TipRobot, TipVelocity};
 use mocomp_perception::{
-    corrupt_scan, ClassicalSegmenter, OracleSegmenter, ScanMeasurement, Segmenter,
+    corrupt_scan, ClassicalSegmenter, Corruption, OracleSegmenter, ScanMeasurement, Segmenter,
 };
 use mocomp_twin::{Motion, Twin};
 use std::collections::{BTreeMap, VecDeque};
@@ -430,6 +430,16 @@ impl Faults {
             false
         }
     }
+    /// The wrong segmentation of a B5-scan streaming in (drawn at its first
+    /// B-scan, as [`Faults::wrong_scan`] draws it for a whole scan).
+    fn wrong_draw(&mut self, a_scans: usize) -> Option<Corruption> {
+        let p = self.cfg.wrong_scan_rate;
+        if self.chance(p) {
+            Corruption::draw(a_scans, &mut self.rng)
+        } else {
+            None
+        }
+    }
     fn lose_command(&mut self) -> bool {
         let p = self.cfg.lost_command_rate;
         self.chance(p)
@@ -453,6 +463,25 @@ impl Faults {
         }
     }
 }
+
+/// A B5-scan streaming through the pipeline B-scan by B-scan.
+struct StreamFrame {
+    seq: u64,
+    /// A fault drops the whole scan (decided at its first B-scan).
+    dropped: bool,
+    corrupt: Option<Corruption>,
+    /// A latency spike (fault), drawn at its first B-scan: it holds up the
+    /// B-scans from there on and the whole scan.
+    spike_s: f64,
+    /// B-scans measured so far.
+    next: usize,
+    /// When the pipeline is free for its next B-scan.
+    free_s: f64,
+}
+
+/// A B-scan's retinal sample on its way to the controller: when it gets
+/// there, its B5-scan, slot, acquisition time and displacement.
+type EarlySample = (f64, u64, usize, f64, f64);
 
 /// One trial: a fresh eye, needle and robot.
 #[allow(clippy::too_many_arguments)]
@@ -486,6 +515,14 @@ fn run_trial(
     let mut scan = B5Scan::allocate(&g, true);
     let mut pending: VecDeque<(f64, ScanMeasurement, bool, f64, f64)> = VecDeque::with_capacity(16);
     let mut pipeline_free_s = 0.0f64;
+    // Streaming: each B-scan takes its share of the B5-scan's mean
+    // processing time (twin timing) as soon as it is acquired.
+    let stream =
+        cfg.pipeline.stream_bscans && perception.streams() && lp.controller().uses_bscans();
+    let bscan_s = cfg.twin.timing.bscan_s;
+    let share_s = cfg.twin.timing.processing_s / g.n_bscans.max(1) as f64;
+    let mut frame: Option<StreamFrame> = None;
+    let mut early: VecDeque<EarlySample> = VecDeque::with_capacity(16);
     let mut command = TipVelocity::ZERO;
     let dt = mocomp_twin::DT_S;
     let sample_every = ((cfg.output.sample_period_s / dt).round() as usize).max(1);
@@ -523,17 +560,83 @@ fn run_trial(
         if k > 0 {
             twin.advance_to(t);
         }
+        // Streaming: each B-scan enters the pipeline once acquired.
+        while let Some((b, f)) = stream.then(|| twin.poll_bscan()).flatten() {
+            if b == 0 {
+                let dropped = faults.drop_scan(f.t_start_s);
+                let corrupt = if dropped {
+                    None
+                } else {
+                    faults.wrong_draw(g.a_scans)
+                };
+                let spike_s = if dropped {
+                    0.0
+                } else {
+                    faults.latency_spike_s()
+                };
+                frame = Some(StreamFrame {
+                    seq: f.seq,
+                    dropped,
+                    corrupt,
+                    spike_s,
+                    next: 0,
+                    free_s: pipeline_free_s + spike_s,
+                });
+            }
+            if let Some(fr) = frame.as_mut().filter(|fr| fr.seq == f.seq && !fr.dropped) {
+                stream_bscan(&mut perception, fr, f, b, bscan_s, share_s, &mut early)?;
+            }
+        }
         // A completed B5-scan enters the pipeline (unless a fault drops it).
         if twin
             .poll_scan(t, &mut scan)
             .map_err(|e| ExperimentError::Runtime(e.to_string()))?
-            && !faults.drop_scan(scan.t_start_s)
         {
-            observer.scan(trial, &scan)?;
-            let (m, tampered) = perception.measure(&scan, &mut |l| faults.wrong_scan(l))?;
-            let done = pipeline_free_s.max(t) + twin.draw_processing_s() + faults.latency_spike_s();
-            pipeline_free_s = done;
-            pending.push_back((done, m, tampered, scan.t_start_s, scan.t_end_s));
+            let mut d_s = 0.0;
+            let measured = if stream {
+                match frame.take() {
+                    Some(fr) if fr.seq == scan.seq && fr.dropped => None,
+                    Some(mut fr) if fr.seq == scan.seq => {
+                        for b in fr.next..g.n_bscans {
+                            stream_bscan(
+                                &mut perception,
+                                &mut fr,
+                                &scan,
+                                b,
+                                bscan_s,
+                                share_s,
+                                &mut early,
+                            )?;
+                        }
+                        let m = perception.finish(&scan)?;
+                        d_s = twin.draw_processing_s() + fr.spike_s;
+                        Some((m, fr.corrupt.is_some()))
+                    }
+                    _ => {
+                        return Err(ExperimentError::Runtime(format!(
+                            "scan {} arrived without its B-scans streaming in",
+                            scan.seq
+                        )))
+                    }
+                }
+            } else if !faults.drop_scan(scan.t_start_s) {
+                let (m, tampered) = perception.measure(&scan, &mut |l| faults.wrong_scan(l))?;
+                d_s = twin.draw_processing_s() + faults.latency_spike_s();
+                Some((m, tampered))
+            } else {
+                None
+            };
+            if let Some((m, tampered)) = measured {
+                observer.scan(trial, &scan)?;
+                // The B5-scan's measurement comes at the batch time, and
+                // none of its B-scans' samples after it.
+                let done = pipeline_free_s.max(t) + d_s;
+                for e in early.iter_mut().filter(|e| e.1 == scan.seq) {
+                    e.0 = e.0.min(done);
+                }
+                pipeline_free_s = done;
+                pending.push_back((done, m, tampered, scan.t_start_s, scan.t_end_s));
+            }
         }
         // Compensation starts after the warm-up.
         if lp.engage_due(t) {
@@ -547,8 +650,29 @@ fn run_trial(
                 robot,
             })?;
         }
-        // Processed scans reach the controller in order.
-        while pending.front().is_some_and(|p| p.0 <= t) {
+        // Processed B-scans and scans reach the controller in order.
+        loop {
+            let next_scan = pending.front().map(|p| p.0).filter(|&d| d <= t);
+            if let Some(&(at, seq, b, ts, dz)) = early.front() {
+                if at <= t && next_scan.is_none_or(|d| at <= d) {
+                    early.pop_front();
+                    lp.on_bscan(t, b, ts, dz);
+                    if observer.active() {
+                        observer.event(&LoopEvent::Bscan {
+                            trial,
+                            t_s: t,
+                            seq,
+                            b,
+                            sample_t_s: ts,
+                            dz_um: dz,
+                        })?;
+                    }
+                    continue;
+                }
+            }
+            if next_scan.is_none() {
+                break;
+            }
             let Some((done, m, tampered, t0, t1)) = pending.pop_front() else {
                 break;
             };
@@ -685,6 +809,30 @@ fn run_trial(
     } else {
         Ok(None)
     }
+}
+
+/// Measures B-scan `b` of a streaming frame and queues its sample for when
+/// the pipeline is done with it.
+fn stream_bscan(
+    perception: &mut Perception,
+    fr: &mut StreamFrame,
+    scan: &B5Scan,
+    b: usize,
+    bscan_s: f64,
+    share_s: f64,
+    early: &mut VecDeque<EarlySample>,
+) -> Result<(), ExperimentError> {
+    let sample = perception.measure_bscan(scan, b, fr.corrupt.as_ref())?;
+    let acquired = scan
+        .t_bscan_s
+        .get(b)
+        .map_or(f64::NAN, |t| t + 0.5 * bscan_s);
+    fr.free_s = fr.free_s.max(acquired) + share_s;
+    fr.next = b + 1;
+    if let Some((ts, dz)) = sample {
+        early.push_back((fr.free_s, scan.seq, b, ts, dz));
+    }
+    Ok(())
 }
 
 /// Puts the needle tip at the trial's start height above the ILM (drawn

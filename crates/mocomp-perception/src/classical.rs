@@ -16,7 +16,7 @@
 //! the image (noise floor and tissue level from percentiles), so the same
 //! code runs on real 8-bit B-scans.
 
-use crate::{check_buffers, PerceptionError, Segmenter};
+use crate::{check_bscan, check_buffers, PerceptionError, Segmenter};
 use mocomp_core::{parallel_for_each, B5Scan, BScan, Label, LabelMap};
 
 /// Tunable parameters of the classical segmenter.
@@ -114,13 +114,7 @@ impl Segmenter for ClassicalSegmenter {
     fn segment(&mut self, scan: &B5Scan, out: &mut [LabelMap]) -> Result<(), PerceptionError> {
         check_buffers(scan, out)?;
         for b in &scan.bscans {
-            if b.rows() < 64 || b.a_scans() < 8 {
-                return Err(PerceptionError::BadScan(format!(
-                    "B-scan of {} A-scans x {} rows is too small",
-                    b.a_scans(),
-                    b.rows()
-                )));
-            }
+            check_size(b)?;
         }
         self.scratch
             .resize_with(scan.bscans.len(), Scratch::default);
@@ -136,6 +130,35 @@ impl Segmenter for ClassicalSegmenter {
         });
         Ok(())
     }
+    fn streams(&self) -> bool {
+        true
+    }
+    fn segment_bscan(
+        &mut self,
+        scan: &B5Scan,
+        b: usize,
+        out: &mut LabelMap,
+    ) -> Result<(), PerceptionError> {
+        let img = &scan.bscans[check_bscan(scan, b, out)?];
+        check_size(img)?;
+        if self.scratch.is_empty() {
+            self.scratch.push(Scratch::default());
+        }
+        segment_one(&self.p, img, &mut self.scratch[0], out);
+        Ok(())
+    }
+}
+
+/// The smallest B-scan the filters below work on.
+fn check_size(b: &BScan) -> Result<(), PerceptionError> {
+    if b.rows() < 64 || b.a_scans() < 8 {
+        return Err(PerceptionError::BadScan(format!(
+            "B-scan of {} A-scans x {} rows is too small",
+            b.a_scans(),
+            b.rows()
+        )));
+    }
+    Ok(())
 }
 
 fn segment_one(p: &ClassicalParams, img: &BScan, sc: &mut Scratch, out: &mut LabelMap) {

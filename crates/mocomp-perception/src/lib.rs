@@ -8,7 +8,7 @@ mod surfaces;
 mod tracker;
 
 pub use classical::{ClassicalParams, ClassicalSegmenter};
-pub use oracle::{corrupt_scan, OracleSegmenter};
+pub use oracle::{corrupt_scan, Corruption, OracleSegmenter};
 pub use surfaces::{ScanMeasurement, SurfaceAnalyzer, Surfaces, TipEstimate};
 pub use tracker::{RetinaObservation, RetinaTracker, TrackerParams, MAX_BSCANS};
 
@@ -29,6 +29,9 @@ pub enum PerceptionError {
     /// Output buffers do not match the scan.
     #[error("label buffers do not match the scan: {0}")]
     Buffers(String),
+    /// The segmenter cannot do what was asked.
+    #[error("unsupported: {0}")]
+    Unsupported(String),
 }
 
 /// Turns the B-scans of a B5-scan into label maps (authors' convention:
@@ -43,6 +46,51 @@ pub trait Segmenter: Send {
     }
     /// Writes one label map per B-scan into `out` (caller-owned).
     fn segment(&mut self, scan: &B5Scan, out: &mut [LabelMap]) -> Result<(), PerceptionError>;
+    /// Whether it can segment one B-scan at a time
+    /// ([`Segmenter::segment_bscan`]): each map then depends on its own
+    /// B-scan only, so a pipeline may segment a B-scan as soon as it is
+    /// acquired. The UNet's band crop is placed from the whole B5-scan and
+    /// does not.
+    fn streams(&self) -> bool {
+        false
+    }
+    /// Writes B-scan `b`'s label map (called for b = 0, 1, .. of a B5-scan,
+    /// in order; the maps equal those [`Segmenter::segment`] writes).
+    fn segment_bscan(
+        &mut self,
+        _scan: &B5Scan,
+        _b: usize,
+        _out: &mut LabelMap,
+    ) -> Result<(), PerceptionError> {
+        Err(PerceptionError::Unsupported(format!(
+            "the {} segmenter needs whole B5-scans",
+            self.name()
+        )))
+    }
+}
+
+/// Checks B-scan `b` of `scan` against its label map; returns `b`.
+pub(crate) fn check_bscan(
+    scan: &B5Scan,
+    b: usize,
+    out: &LabelMap,
+) -> Result<usize, PerceptionError> {
+    let img = scan.bscans.get(b).ok_or_else(|| {
+        PerceptionError::BadScan(format!(
+            "no B-scan {b} in a B5-scan of {}",
+            scan.bscans.len()
+        ))
+    })?;
+    if img.a_scans() != out.a_scans() || img.rows() != out.rows() {
+        return Err(PerceptionError::Buffers(format!(
+            "B-scan {b}: image {}x{} vs labels {}x{}",
+            img.a_scans(),
+            img.rows(),
+            out.a_scans(),
+            out.rows()
+        )));
+    }
+    Ok(b)
 }
 
 pub(crate) fn check_buffers(scan: &B5Scan, out: &[LabelMap]) -> Result<(), PerceptionError> {

@@ -1,4 +1,4 @@
-use crate::{check_buffers, PerceptionError, Segmenter};
+use crate::{check_bscan, check_buffers, PerceptionError, Segmenter};
 use mocomp_core::{B5Scan, Label, LabelMap, Rng};
 
 /// Returns the twin's ground truth, optionally with wrongly segmented scans
@@ -7,6 +7,8 @@ pub struct OracleSegmenter {
     error_rate: f64,
     rng: Rng,
     scratch: Vec<u8>,
+    /// The wrong segmentation of the B5-scan streaming in, if any.
+    frame: Option<Corruption>,
 }
 
 impl OracleSegmenter {
@@ -20,6 +22,7 @@ impl OracleSegmenter {
             },
             rng: Rng::derive(seed, "oracle"),
             scratch: Vec::new(),
+            frame: None,
         }
     }
 }
@@ -32,20 +35,48 @@ pub fn corrupt_scan(labels: &mut [LabelMap], rng: &mut Rng, scratch: &mut Vec<u8
     let Some(n) = labels.first().map(|l| l.a_scans()) else {
         return;
     };
-    if n == 0 {
+    let Some(c) = Corruption::draw(n, rng) else {
         return;
-    }
-    let span = ((rng.range(0.3, 0.7) * n as f64) as usize).min(n);
-    let start = rng.below(n - span + 1);
-    let shift = rng.range(10.0, 60.0) as isize * if rng.chance(0.5) { 1 } else { -1 };
+    };
     for lab in labels.iter_mut() {
+        c.apply(lab, scratch);
+    }
+}
+
+/// One wrong segmentation ([`corrupt_scan`]), drawn once per B5-scan and
+/// applied to each of its label maps, also one at a time as B-scans stream
+/// in (the same draws as `corrupt_scan`, so both give the same maps).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Corruption {
+    start: usize,
+    span: usize,
+    shift: isize,
+}
+
+impl Corruption {
+    /// Draws the span and shift for label maps of `a_scans` columns
+    /// (`None` for an empty map).
+    pub fn draw(a_scans: usize, rng: &mut Rng) -> Option<Self> {
+        let n = a_scans;
+        if n == 0 {
+            return None;
+        }
+        let span = ((rng.range(0.3, 0.7) * n as f64) as usize).min(n);
+        let start = rng.below(n - span + 1);
+        let shift = rng.range(10.0, 60.0) as isize * if rng.chance(0.5) { 1 } else { -1 };
+        Some(Self { start, span, shift })
+    }
+
+    /// Shifts the retina labels of one map (the needle stays).
+    pub fn apply(&self, lab: &mut LabelMap, scratch: &mut Vec<u8>) {
         let rows = lab.rows() as isize;
-        for c in start..start + span {
+        let end = (self.start + self.span).min(lab.a_scans());
+        for c in self.start..end {
             let col = lab.a_scan_mut(c);
             scratch.clear();
             scratch.extend_from_slice(col);
             for (r, v) in col.iter_mut().enumerate() {
-                let s = r as isize - shift;
+                let s = r as isize - self.shift;
                 let moved = if (0..rows).contains(&s) {
                     scratch[s as usize]
                 } else {
@@ -79,6 +110,32 @@ impl Segmenter for OracleSegmenter {
         }
         if self.error_rate > 0.0 && self.rng.chance(self.error_rate) {
             corrupt_scan(out, &mut self.rng, &mut self.scratch);
+        }
+        Ok(())
+    }
+    fn streams(&self) -> bool {
+        true
+    }
+    /// The wrong-scan draw is made at B-scan 0, as `segment` makes it once
+    /// per B5-scan.
+    fn segment_bscan(
+        &mut self,
+        scan: &B5Scan,
+        b: usize,
+        out: &mut LabelMap,
+    ) -> Result<(), PerceptionError> {
+        let truth = scan.truth.as_ref().ok_or(PerceptionError::NoTruth)?;
+        let t = check_bscan(scan, b, out)?;
+        let t = truth.get(t).ok_or(PerceptionError::NoTruth)?;
+        out.clone_from(t);
+        if b == 0 {
+            self.frame = None;
+            if self.error_rate > 0.0 && self.rng.chance(self.error_rate) {
+                self.frame = Corruption::draw(out.a_scans(), &mut self.rng);
+            }
+        }
+        if let Some(c) = self.frame {
+            c.apply(out, &mut self.scratch);
         }
         Ok(())
     }

@@ -8,7 +8,7 @@
 //! gap-filled (here: linear interpolation along each B-scan) to read the
 //! layers under the tip, which the needle's shadow hides.
 
-use crate::tracker::{RetinaObservation, RetinaTracker, TrackerParams};
+use crate::tracker::{RetinaObservation, RetinaTracker, ScanInProgress, TrackerParams};
 use mocomp_core::{median_in_place, Label, LabelMap, Rng, ScanGeometry};
 
 /// Top-surface rows per B-scan and A-scan (`-1` where the class is absent).
@@ -40,16 +40,24 @@ impl Surfaces {
             *self = Surfaces::new(labels.len(), a);
         }
         for (b, lab) in labels.iter().enumerate() {
-            for c in 0..lab.a_scans() {
-                let col = lab.a_scan(c);
-                // One vectorisable search per class; most A-scans hold each
-                // class once, as a run.
-                let first = |v: u8| memchr::memchr(v, col).map_or(-1, |p| p as i16);
-                let k = b * self.a_scans + c;
-                self.needle[k] = first(1);
-                self.ilm[k] = first(2);
-                self.rpe[k] = first(3);
-            }
+            self.extract_bscan(b, lab);
+        }
+    }
+    /// Extracts B-scan `b`'s surfaces from its label map (the other
+    /// B-scans' rows are kept); a map of another width is ignored.
+    pub fn extract_bscan(&mut self, b: usize, lab: &LabelMap) {
+        if b >= self.n_bscans || lab.a_scans() != self.a_scans {
+            return;
+        }
+        for c in 0..lab.a_scans() {
+            let col = lab.a_scan(c);
+            // One vectorisable search per class; most A-scans hold each
+            // class once, as a run.
+            let first = |v: u8| memchr::memchr(v, col).map_or(-1, |p| p as i16);
+            let k = b * self.a_scans + c;
+            self.needle[k] = first(1);
+            self.ilm[k] = first(2);
+            self.rpe[k] = first(3);
         }
     }
     /// The surface rows of one class.
@@ -136,6 +144,8 @@ pub struct SurfaceAnalyzer {
     pts: Vec<(f64, f64, usize)>,
     inl: Vec<bool>,
     tracker: RetinaTracker,
+    /// The B5-scan being registered B-scan by B-scan.
+    stream: Option<(ScanInProgress, RetinaObservation)>,
 }
 
 impl SurfaceAnalyzer {
@@ -148,6 +158,7 @@ impl SurfaceAnalyzer {
             pts: Vec::with_capacity(g.n_bscans * g.a_scans),
             inl: Vec::with_capacity(g.n_bscans * g.a_scans),
             tracker: RetinaTracker::new(g, TrackerParams::default()),
+            stream: None,
         }
     }
 
@@ -176,8 +187,46 @@ impl SurfaceAnalyzer {
         t_mid_s: f64,
         t_bscan_s: &[f64],
     ) -> ScanMeasurement {
-        let g = self.g;
         let retina = self.tracker.observe(&s.ilm, t_bscan_s);
+        self.measure_with(s, seq, t_mid_s, retina)
+    }
+
+    /// Starts a B5-scan whose B-scans arrive one at a time
+    /// ([`SurfaceAnalyzer::observe_bscan`] for each, then
+    /// [`SurfaceAnalyzer::finish_scan`]): gives what
+    /// [`SurfaceAnalyzer::analyze_timed`] gives for the whole scan.
+    pub fn begin_scan(&mut self) {
+        self.stream = Some((self.tracker.begin_scan(), RetinaObservation::EMPTY));
+    }
+
+    /// Registers B-scan `b` of `s` (its surfaces already extracted),
+    /// acquired at `t_s`; returns its retinal sample `(t_s, dz_um)` (the
+    /// tracker may move the stamp), if it gave one.
+    pub fn observe_bscan(&mut self, s: &Surfaces, b: usize, t_s: f64) -> Option<(f64, f64)> {
+        let (scan, obs) = self.stream.as_mut()?;
+        let n = s.a_scans;
+        let line = s.ilm.get(b * n..(b + 1) * n)?;
+        self.tracker
+            .observe_bscan(scan, b, line, t_s, obs)
+            .then(|| (obs.t_s[b], obs.dz_um[b]))
+    }
+
+    /// Measures the B5-scan begun with [`SurfaceAnalyzer::begin_scan`], its
+    /// retinal samples those its B-scans gave; `None` if none was begun.
+    pub fn finish_scan(&mut self, s: &Surfaces, seq: u64, t_mid_s: f64) -> Option<ScanMeasurement> {
+        let (scan, obs) = self.stream.take()?;
+        self.tracker.end_scan(&scan, &obs);
+        Some(self.measure_with(s, seq, t_mid_s, obs))
+    }
+
+    fn measure_with(
+        &mut self,
+        s: &Surfaces,
+        seq: u64,
+        t_mid_s: f64,
+        retina: RetinaObservation,
+    ) -> ScanMeasurement {
+        let g = self.g;
         let total = (s.n_bscans * s.a_scans).max(1) as f64;
         self.zs.clear();
         self.zs

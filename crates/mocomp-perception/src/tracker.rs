@@ -112,6 +112,15 @@ impl RetinaObservation {
     }
 }
 
+/// A B5-scan being registered B-scan by B-scan: whether the template was
+/// still being built, and whether no scan had been folded in yet, when it
+/// began (fixed for all its B-scans, as in a whole-scan registration).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct ScanInProgress {
+    building: bool,
+    first: bool,
+}
+
 /// Template-registration tracker (see the module docs). Owns its buffers;
 /// no allocation per scan once built.
 #[derive(Debug, Clone)]
@@ -161,73 +170,109 @@ impl RetinaTracker {
         if ilm.len() < nb * n {
             return out;
         }
-        out.n = nb;
-        let building = self.scans_in < self.p.template_scans;
-        let mut any = false;
+        let scan = self.begin_scan();
         for b in 0..nb {
-            out.t_s[b] = t_bscan_s[b];
-            let line = &ilm[b * n..(b + 1) * n];
+            self.observe_bscan(&scan, b, &ilm[b * n..(b + 1) * n], t_bscan_s[b], &mut out);
+        }
+        self.end_scan(&scan, &out);
+        out
+    }
+
+    /// Starts a B5-scan whose B-scans are then registered one at a time
+    /// ([`RetinaTracker::observe_bscan`], then [`RetinaTracker::end_scan`]),
+    /// as they are acquired: each B-scan's sample depends on its own ILM
+    /// and template only, so this gives what [`RetinaTracker::observe`]
+    /// gives for the whole scan.
+    pub fn begin_scan(&self) -> ScanInProgress {
+        ScanInProgress {
+            building: self.scans_in < self.p.template_scans,
+            first: self.scans_in == 0,
+        }
+    }
+
+    /// Registers B-scan `b`'s ILM rows (`line`, `-1` where absent), acquired
+    /// at `t_s`, into `out` (its slot `b`; `out.n` grows to cover it).
+    /// Returns whether it gave a sample.
+    pub fn observe_bscan(
+        &mut self,
+        scan: &ScanInProgress,
+        b: usize,
+        line: &[i16],
+        t_s: f64,
+        out: &mut RetinaObservation,
+    ) -> bool {
+        let n = self.a_scans;
+        if b >= self.n_bscans.min(MAX_BSCANS) || line.len() != n {
+            return false;
+        }
+        out.n = out.n.max(b + 1);
+        out.t_s[b] = t_s;
+        let tpl = &self.template[b * n..(b + 1) * n];
+        self.diffs.clear();
+        self.diffs.extend(
+            line.iter()
+                .zip(tpl)
+                .filter(|(&r, t)| r >= 0 && t.is_finite())
+                .map(|(&r, &t)| r as f64 - t),
+        );
+        let trimmed = if scan.first {
+            // The first valid scan defines the zero displacement.
+            (line.iter().filter(|&&r| r >= 0).count() >= self.p.min_columns).then_some((0.0, 0.0))
+        } else {
+            self.trimmed_mean()
+        };
+        let Some((d, med)) = trimmed else {
+            return false;
+        };
+        if self.p.bscan_s > 0.0 && n > 1 {
+            // Mean column of the A-scans the trimmed mean used.
+            let (mut sc, mut k) = (0.0, 0usize);
             let tpl = &self.template[b * n..(b + 1) * n];
-            self.diffs.clear();
-            self.diffs.extend(
-                line.iter()
-                    .zip(tpl)
-                    .filter(|(&r, t)| r >= 0 && t.is_finite())
-                    .map(|(&r, &t)| r as f64 - t),
-            );
-            let trimmed = if self.scans_in == 0 {
-                // The first valid scan defines the zero displacement.
-                (line.iter().filter(|&&r| r >= 0).count() >= self.p.min_columns)
-                    .then_some((0.0, 0.0))
-            } else {
-                self.trimmed_mean()
-            };
-            let Some((d, med)) = trimmed else { continue };
-            if self.p.bscan_s > 0.0 && n > 1 {
-                // Mean column of the A-scans the trimmed mean used.
-                let (mut sc, mut k) = (0.0, 0usize);
-                let tpl = &self.template[b * n..(b + 1) * n];
-                for (c, (&r, &t)) in line.iter().zip(tpl).enumerate() {
-                    if r >= 0 && t.is_finite() && (r as f64 - t - med).abs() <= self.p.trim_rows {
-                        sc += c as f64;
-                        k += 1;
-                    }
-                }
-                if k > 0 {
-                    let frac = sc / k as f64 / (n - 1) as f64 - 0.5;
-                    out.t_s[b] += frac * self.p.bscan_s;
+            for (c, (&r, &t)) in line.iter().zip(tpl).enumerate() {
+                if r >= 0 && t.is_finite() && (r as f64 - t - med).abs() <= self.p.trim_rows {
+                    sc += c as f64;
+                    k += 1;
                 }
             }
-            any = true;
-            out.dz_um[b] = d * self.um_per_row;
-            out.columns[b] = line
-                .iter()
-                .filter(|&&r| r >= 0)
-                .count()
-                .min(u16::MAX as usize) as u16;
-            // Template upkeep: average while building, then only fill
-            // columns never seen before (frozen, hence anchored).
-            let tpl = &mut self.template[b * n..(b + 1) * n];
-            let cnt = &mut self.counts[b * n..(b + 1) * n];
-            for c in 0..n {
-                let r = line[c];
-                if r < 0 {
-                    continue;
-                }
-                let v = r as f64 - d;
-                if !tpl[c].is_finite() {
-                    tpl[c] = v;
-                    cnt[c] = 1;
-                } else if building && (v - tpl[c]).abs() <= self.p.trim_rows {
-                    cnt[c] += 1;
-                    tpl[c] += (v - tpl[c]) / cnt[c] as f64;
-                }
+            if k > 0 {
+                let frac = sc / k as f64 / (n - 1) as f64 - 0.5;
+                out.t_s[b] += frac * self.p.bscan_s;
             }
         }
-        if any && building {
+        out.dz_um[b] = d * self.um_per_row;
+        out.columns[b] = line
+            .iter()
+            .filter(|&&r| r >= 0)
+            .count()
+            .min(u16::MAX as usize) as u16;
+        // Template upkeep: average while building, then only fill columns
+        // never seen before (frozen, hence anchored).
+        let tpl = &mut self.template[b * n..(b + 1) * n];
+        let cnt = &mut self.counts[b * n..(b + 1) * n];
+        for c in 0..n {
+            let r = line[c];
+            if r < 0 {
+                continue;
+            }
+            let v = r as f64 - d;
+            if !tpl[c].is_finite() {
+                tpl[c] = v;
+                cnt[c] = 1;
+            } else if scan.building && (v - tpl[c]).abs() <= self.p.trim_rows {
+                cnt[c] += 1;
+                tpl[c] += (v - tpl[c]) / cnt[c] as f64;
+            }
+        }
+        true
+    }
+
+    /// Ends the B5-scan `out` holds: it counts towards the template if any
+    /// of its B-scans gave a sample.
+    pub fn end_scan(&mut self, scan: &ScanInProgress, out: &RetinaObservation) {
+        let n = out.n.min(MAX_BSCANS);
+        if scan.building && out.dz_um[..n].iter().any(|d| d.is_finite()) {
             self.scans_in += 1;
         }
-        out
     }
 
     /// Mean of the differences within `trim_rows` of their median, and

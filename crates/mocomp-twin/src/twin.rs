@@ -184,6 +184,9 @@ pub struct Twin {
     frame_start_s: f64,
     frame_period_s: f64,
     next_b: usize,
+    /// B-scans of the frame under way already rendered (handed out by
+    /// [`Twin::poll_bscan`]).
+    rendered: usize,
     snaps: Vec<Snapshot>,
     seq: u64,
     ready: Option<B5Scan>,
@@ -246,6 +249,7 @@ impl Twin {
             frame_start_s: 0.0,
             frame_period_s,
             next_b: 0,
+            rendered: 0,
             snaps,
             seq: 0,
             ready: None,
@@ -401,35 +405,49 @@ impl Twin {
         }
     }
 
-    fn finish_frame(&mut self) {
+    /// The buffer the frame under way is rendered into, its header set.
+    fn frame_buffer(&mut self) -> &mut B5Scan {
         let g = self.g;
         let tb = self.spec.timing.bscan_s;
-        let mut out = self
-            .spare
-            .take()
-            .unwrap_or_else(|| B5Scan::allocate(&g, true));
+        let out = self.spare.get_or_insert_with(|| B5Scan::allocate(&g, true));
         out.seq = self.seq;
         out.t_start_s = self.frame_start_s;
         out.t_end_s = self.frame_start_s + g.n_bscans as f64 * tb;
         for (b, t) in out.t_bscan_s.iter_mut().enumerate() {
             *t = self.frame_start_s + (b as f64 + 0.5) * tb;
         }
-        let truth = out.truth.get_or_insert_with(|| {
+        out.truth.get_or_insert_with(|| {
             (0..g.n_bscans)
                 .map(|_| mocomp_core::LabelMap::zeros(g.a_scans, g.rows))
                 .collect()
         });
+        out
+    }
+
+    /// Renders B-scans `from..to` of the frame under way (each from its own
+    /// snapshot, with its own noise stream: the same pixels whenever it is
+    /// rendered).
+    fn render_bscans(&mut self, from: usize, to: usize) {
+        self.frame_buffer();
+        let Some(out) = self.spare.as_mut() else {
+            return;
+        };
         let renderer = &self.renderer;
         let shadow = &self.eye.shadow_per_col;
         let render_pixels = self.render_pixels;
         let (seed, seq) = (self.seed, self.seq);
         let snaps = &self.snaps;
+        let Some(truth) = out.truth.as_mut() else {
+            return;
+        };
         let jobs: Vec<_> = out
             .bscans
             .iter_mut()
             .zip(truth.iter_mut())
             .zip(snaps.iter())
             .enumerate()
+            .skip(from)
+            .take(to.saturating_sub(from))
             .collect();
         let work = |(b, ((img, lab), snap)): (
             usize,
@@ -447,14 +465,38 @@ impl Twin {
             renderer.render(&s, shadow, &mut rng, render_pixels.then_some(img), lab);
         };
         mocomp_core::parallel_for_each(jobs, 2, work);
-        self.ready = Some(out);
+    }
+
+    fn finish_frame(&mut self) {
+        let n = self.g.n_bscans;
+        self.render_bscans(self.rendered, n);
+        self.ready = self.spare.take();
+        self.rendered = 0;
         self.seq += 1;
         self.frame_start_s += self.frame_period_s;
         self.frame_period_s = self
             .spec
             .timing
-            .draw_period(g.n_bscans, &mut self.rng_timing);
+            .draw_period(self.g.n_bscans, &mut self.rng_timing);
         self.next_b = 0;
+    }
+
+    /// The next B-scan of the frame under way whose acquisition has ended
+    /// (and that was not handed out yet), rendered: `(b, frame)`, where
+    /// only B-scans `..=b` of `frame` (images, truth, times) are valid. For
+    /// a pipeline that processes each B-scan as it is acquired; the whole
+    /// frame still arrives through [`ScanSource::poll_scan`], with the
+    /// B-scans not handed out here (the last one ends with the frame).
+    pub fn poll_bscan(&mut self) -> Option<(usize, &B5Scan)> {
+        let b = self.rendered;
+        let tb = self.spec.timing.bscan_s;
+        let ended = self.frame_start_s + (b as f64 + 1.0) * tb <= self.t_s + 1e-9;
+        if b >= self.next_b || b >= self.g.n_bscans || !ended {
+            return None;
+        }
+        self.render_bscans(b, b + 1);
+        self.rendered = b + 1;
+        self.spare.as_ref().map(|f| (b, f))
     }
 
     /// Draws one processing latency for the pipeline stage (twin timing).
@@ -464,7 +506,9 @@ impl Twin {
 
     /// Returns a consumed scan buffer for reuse (avoids reallocation).
     pub fn recycle(&mut self, scan: B5Scan) {
-        self.spare = Some(scan);
+        if self.rendered == 0 {
+            self.spare = Some(scan);
+        }
     }
 }
 
@@ -481,7 +525,8 @@ impl ScanSource for Twin {
                     )));
                 }
                 std::mem::swap(&mut scan, out);
-                if !scan.bscans.is_empty() {
+                // The next frame may already be rendering into a buffer.
+                if !scan.bscans.is_empty() && self.spare.is_none() {
                     self.spare = Some(scan);
                 }
                 Ok(true)
