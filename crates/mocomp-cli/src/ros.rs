@@ -462,6 +462,11 @@ pub fn node(a: &NodeArgs) -> Result<()> {
         mocomp_experiment::runner::segmenter_name(&cfg.segmenter)
     );
 
+    if cfg.pipeline.stream_bscans {
+        eprintln!(
+            "{who}: pipeline.stream_bscans: the node measures whole B5-scans (streaming B-scans is twin-only so far)"
+        );
+    }
     let t0 = wall_s();
     let now = || wall_s() - t0;
     let mut problems = Problems::default();
