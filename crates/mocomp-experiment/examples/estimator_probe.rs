@@ -146,6 +146,11 @@ fn main() {
             scans += 1.0;
             let robot = still(t);
             let c = Instant::now();
+            // As the streaming pipeline feeds it: each B-scan's sample
+            // first, then the whole scan (whose samples are then skipped).
+            for (b, tb, z, _) in m.retina.samples() {
+                ctrl.observe_bscan(t, b, tb, z);
+            }
             std::hint::black_box(ctrl.on_scan(t, &m, Some(robot)));
             ctrl_cost += c.elapsed().as_secs_f64();
             rej += u.rejected;
