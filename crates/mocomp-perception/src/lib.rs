@@ -12,7 +12,7 @@ pub use oracle::{corrupt_scan, Corruption, OracleSegmenter};
 pub use surfaces::{ScanMeasurement, SurfaceAnalyzer, Surfaces, TipEstimate};
 pub use tracker::{RetinaObservation, RetinaTracker, TrackerParams, MAX_BSCANS};
 
-use mocomp_core::{B5Scan, LabelMap};
+use mocomp_core::{B5Scan, BScan, LabelMap};
 use thiserror::Error;
 
 /// Errors of the perception crate.
@@ -81,16 +81,22 @@ pub(crate) fn check_bscan(
             scan.bscans.len()
         ))
     })?;
-    if img.a_scans() != out.a_scans() || img.rows() != out.rows() {
+    check_pair(b, img, out)?;
+    Ok(b)
+}
+
+/// B-scan `b`'s image and label map have the same size.
+fn check_pair(b: usize, img: &BScan, lab: &LabelMap) -> Result<(), PerceptionError> {
+    if img.a_scans() != lab.a_scans() || img.rows() != lab.rows() {
         return Err(PerceptionError::Buffers(format!(
             "B-scan {b}: image {}x{} vs labels {}x{}",
             img.a_scans(),
             img.rows(),
-            out.a_scans(),
-            out.rows()
+            lab.a_scans(),
+            lab.rows()
         )));
     }
-    Ok(b)
+    Ok(())
 }
 
 pub(crate) fn check_buffers(scan: &B5Scan, out: &[LabelMap]) -> Result<(), PerceptionError> {
@@ -102,15 +108,7 @@ pub(crate) fn check_buffers(scan: &B5Scan, out: &[LabelMap]) -> Result<(), Perce
         )));
     }
     for (b, (img, lab)) in scan.bscans.iter().zip(out).enumerate() {
-        if img.a_scans() != lab.a_scans() || img.rows() != lab.rows() {
-            return Err(PerceptionError::Buffers(format!(
-                "B-scan {b}: image {}x{} vs labels {}x{}",
-                img.a_scans(),
-                img.rows(),
-                lab.a_scans(),
-                lab.rows()
-            )));
-        }
+        check_pair(b, img, lab)?;
     }
     Ok(())
 }
