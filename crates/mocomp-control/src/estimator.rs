@@ -412,6 +412,15 @@ impl ProcessModel<N> for Model {
     }
 }
 
+/// The model in use and its mean state at one moment
+/// ([`RetinaEstimator::snapshot`]).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct EstimateSnapshot {
+    best: usize,
+    x: [f64; N],
+    t_s: f64,
+}
+
 /// What one scan did to the estimator.
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
 pub struct ScanUpdate {
@@ -1079,15 +1088,53 @@ impl RetinaEstimator {
     /// heartbeat, and the anchor would keep that error for the whole run.
     pub fn surprise_at(&self, t_s: f64, half_window_s: f64) -> Option<f64> {
         let (best, x0, t0, obs) = self.before_last.as_ref()?;
-        if *t0 > t_s {
+        self.surprise(*best, x0, *t0, obs, t_s, half_window_s)
+    }
+
+    /// The model in use and its mean state now, for
+    /// [`RetinaEstimator::surprise_since`].
+    pub fn snapshot(&self) -> Option<EstimateSnapshot> {
+        let kf = self.kf.as_ref()?[self.best];
+        Some(EstimateSnapshot {
+            best: self.best,
+            x: kf.x,
+            t_s: self.t_s,
+        })
+    }
+
+    /// Like [`RetinaEstimator::surprise_at`], for a prediction made from
+    /// `from` (taken between scans, possibly after some of the last scan's
+    /// samples were fused early): how wrong it was, as the last scan's
+    /// samples after `from`'s time show. Between whole scans it equals
+    /// `surprise_at`.
+    pub fn surprise_since(
+        &self,
+        from: &EstimateSnapshot,
+        t_s: f64,
+        half_window_s: f64,
+    ) -> Option<f64> {
+        let (_, _, _, obs) = self.before_last.as_ref()?;
+        self.surprise(from.best, &from.x, from.t_s, obs, t_s, half_window_s)
+    }
+
+    fn surprise(
+        &self,
+        best: usize,
+        x0: &[f64; N],
+        t0: f64,
+        obs: &RetinaObservation,
+        t_s: f64,
+        half_window_s: f64,
+    ) -> Option<f64> {
+        if t0 > t_s {
             return None;
         }
         // The error grows from ~0 at the state's time: fit e = c (t - t0)
         // to the samples in the window and evaluate it at `t_s`.
-        let m = &self.models[*best];
+        let m = &self.models[best];
         let (mut se, mut ss, mut n) = (0.0, 0.0, 0);
-        for (b, t, z, _) in obs.samples() {
-            let x = crate::kalman::propagate(m, x0, (t - t0).max(0.0));
+        for (b, t, z, _) in obs.samples().filter(|s| s.1 > t0) {
+            let x = crate::kalman::propagate(m, x0, t - t0);
             let e = z - m.meas(&x, b);
             if !e.is_finite() || (t - t_s).abs() > half_window_s {
                 continue;

@@ -10,7 +10,8 @@ mod predictive;
 mod supervisor;
 
 pub use estimator::{
-    EstimatorParams, RetinaEstimator, ScanUpdate, KINEMATIC_MODELS, MODELS, SERIES_MODELS,
+    EstimateSnapshot, EstimatorParams, RetinaEstimator, ScanUpdate, KINEMATIC_MODELS, MODELS,
+    SERIES_MODELS,
 };
 pub use insertion::{InsertionController, InsertionParams, InsertionState};
 pub use kalman::{Kalman, ProcessModel, Update};

@@ -23,7 +23,7 @@
 //!   the start, closing the loop on what the OCT sees if the robot-to-OCT
 //!   registration drifts.
 
-use crate::estimator::{EstimatorParams, RetinaEstimator};
+use crate::estimator::{EstimateSnapshot, EstimatorParams, RetinaEstimator};
 use crate::planner::{Planner, PlannerModel, Scenarios, PLAN_STEPS};
 use crate::{check, ControlError, Controller};
 use mocomp_core::{TipPosition, TipVelocity, UM_PER_MM};
@@ -265,7 +265,7 @@ pub struct PredictiveController {
     still_um: (f64, f64, f64),
     /// The anchor awaits refinement: (the instant it refers to, the
     /// estimator's scan count then).
-    anchor_refine: Option<(f64, u64)>,
+    anchor_refine: Option<(f64, u64, EstimateSnapshot)>,
     /// Compensation was (re)started at this time with this encoder reading
     /// (`anchor`); the anchor refers to that instant, not to the first
     /// command after it (up to a command period later: ~5 um of heartbeat).
@@ -408,12 +408,14 @@ impl PredictiveController {
     }
 
     /// Corrects the anchor's predicted retina by how wrong the next scan
-    /// shows that prediction was (`RetinaEstimator::surprise_at`): the
+    /// shows that prediction was (`RetinaEstimator::surprise_since` the
+    /// state it came from, which may hold some of that scan's samples
+    /// already, fused early): the
     /// anchor would otherwise keep that error for the whole run. Only on
     /// the first scan after anchoring (it tests the state the prediction
     /// came from); nothing after a gap.
     fn refine_anchor(&mut self) {
-        let Some((t_a, updates)) = self.anchor_refine else {
+        let Some((t_a, updates, from)) = self.anchor_refine else {
             return;
         };
         if self.est.updates() == updates {
@@ -425,7 +427,7 @@ impl PredictiveController {
         }
         if let (Some(k), Some(e)) = (
             self.anchor_um.as_mut(),
-            self.est.surprise_at(t_a, ANCHOR_WINDOW_S),
+            self.est.surprise_since(&from, t_a, ANCHOR_WINDOW_S),
         ) {
             *k += e;
         }
@@ -571,7 +573,10 @@ impl PredictiveController {
             };
             let r_a = self.est.predict_confident(t_a, sd).map_or(r_now, |x| x.0);
             self.anchor_um = Some(r_a - self.anchor_z(z_a));
-            self.anchor_refine = Some((t_a, self.est.updates()));
+            self.anchor_refine = self
+                .est
+                .snapshot()
+                .map(|from| (t_a, self.est.updates(), from));
         }
         let k = self.anchor_um.unwrap_or(r_now - z_robot);
         let dt = if self.last_t_s.is_finite() {
