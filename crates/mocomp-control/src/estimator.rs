@@ -1316,6 +1316,8 @@ mod tests {
                     *v += 300.0; // a wrongly segmented scan
                 }
             }
+            // A prediction made now, between whole scans.
+            let snap = whole.snapshot();
             // Scan k: its first `k % 6` samples arrive early (5: all).
             for (b, t, z, _) in o.samples().take(k % 6) {
                 fused += early.fuse_early(b, t, z) as usize;
@@ -1333,6 +1335,11 @@ mod tests {
                 whole.surprise_at(t - 0.06, 0.02),
                 early.surprise_at(t - 0.06, 0.02)
             );
+            if let Some(snap) = snap {
+                // Between whole scans the snapshot is the state before them.
+                let w = whole.surprise_since(&snap, t - 0.06, 0.02);
+                assert_eq!(w, whole.surprise_at(t - 0.06, 0.02), "scan {k}");
+            }
             t0 += 0.1 + 0.03 * rng.range(0.0, 1.0);
         }
         assert!(fused > 600, "{fused} samples fused early");
