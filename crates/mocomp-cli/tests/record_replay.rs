@@ -28,6 +28,8 @@ engage = "immediately"
 kind = "{controller}"
 [segmenter]
 kind = "classical"
+[pipeline]
+stream_bscans = true
 "#
     )
 }
@@ -75,7 +77,7 @@ fn record_then_replay_gives_identical_commands() {
         assert_eq!(r["complete"].as_bool(), Some(true));
         assert!(r["report"]["scans"].as_u64().unwrap() >= 15, "{r}");
         // The predictive controller gets each B-scan's sample as it is
-        // processed (pipeline.stream_bscans, on by default), and replay
+        // processed (pipeline.stream_bscans, set above), and replay
         // hands them over as recorded; the paper's compares whole scans.
         let streamed = r["report"]["bscans_reused"].as_u64().unwrap();
         if controller == "predictive" {

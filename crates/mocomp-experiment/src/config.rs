@@ -299,14 +299,17 @@ pub struct PipelineConfig {
     /// compares whole scans and runs as before), and a segmenter that works
     /// per B-scan (classical, oracle; the UNet places its band crop from
     /// the whole B5-scan, so with it scans are processed whole). The twin
-    /// runner streams; the ROS node processes whole B5-scans still.
+    /// runner streams; the ROS node processes whole B5-scans still. Off by
+    /// default: it helps the fault-free presets (physio-supine max 18.8 ->
+    /// 11.9 um) but costs injections in the fault campaign (vitreous 9 of
+    /// 280 against 1; docs/control.md, section 1).
     pub stream_bscans: bool,
 }
 
 impl Default for PipelineConfig {
     fn default() -> Self {
         Self {
-            stream_bscans: true,
+            stream_bscans: false,
         }
     }
 }
