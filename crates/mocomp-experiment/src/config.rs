@@ -287,7 +287,7 @@ pub enum UnetMode {
 }
 
 /// The processing pipeline.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct PipelineConfig {
     /// Segment and register each B-scan as soon as it is acquired, and
@@ -304,14 +304,6 @@ pub struct PipelineConfig {
     /// 11.9 um) but costs injections in the fault campaign (vitreous 9 of
     /// 280 against 1; docs/control.md, section 1).
     pub stream_bscans: bool,
-}
-
-impl Default for PipelineConfig {
-    fn default() -> Self {
-        Self {
-            stream_bscans: false,
-        }
-    }
 }
 
 /// Output sampling.
