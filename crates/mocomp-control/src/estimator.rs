@@ -817,24 +817,23 @@ impl RetinaEstimator {
         self.updates += 1;
         // The bank before this scan: as the last whole scan left it, also
         // when some of this scan's samples were fused early.
-        let from = self.early_from.take().or_else(|| {
-            self.kf.as_ref().map(|k| {
-                let mut x = [[0.0; N]; MODELS];
-                for (xi, ki) in x.iter_mut().zip(k) {
-                    *xi = ki.x;
-                }
-                (x, self.t_s, self.best)
-            })
-        });
-        self.before_last = from
+        // The bank before this scan: as the last whole scan left it, also
+        // when some of this scan's samples were fused early (no copy of
+        // the bank otherwise).
+        let early = self.early_from.take();
+        let (t_from, best_from) = early.as_ref().map_or((self.t_s, self.best), |e| (e.1, e.2));
+        let x_from =
+            |kfs: &[Kalman<N>; MODELS], i: usize| early.as_ref().map_or(kfs[i].x, |e| e.0[i]);
+        self.before_last = self
+            .kf
             .as_ref()
-            .map(|(x, t, best)| (*best, x[*best], *t, *obs));
+            .map(|k| (best_from, x_from(k, best_from), t_from, *obs));
         let r = self.p.meas_sd_um.powi(2);
         let lambda = self.p.score_forgetting;
         // Score each model on the prediction it made at the previous scan
         // for `score_horizon_s` ahead (the horizon that matters for control
         // and coasting), against this scan's sample closest to that time.
-        if let (Some((xs, t_from, _)), Some(t_target)) = (from.as_ref(), self.score_at_s.take()) {
+        if let (Some(kfs), Some(t_target)) = (self.kf.as_ref(), self.score_at_s.take()) {
             let best = obs
                 .samples()
                 .min_by(|a, b| (a.1 - t_target).abs().total_cmp(&(b.1 - t_target).abs()));
@@ -842,13 +841,14 @@ impl RetinaEstimator {
                 // Each model's prediction, made from its state at the
                 // previous scan, for this sample's own time and B-scan.
                 let mut err = [f64::INFINITY; MODELS];
-                for (i, x0) in xs.iter().enumerate() {
+                for (i, err_i) in err.iter_mut().enumerate() {
                     if i == PULSE && !self.pulse_active {
                         continue;
                     }
-                    let x = crate::kalman::propagate(&self.models[i], x0, (t - t_from).max(0.0));
+                    let x0 = x_from(kfs, i);
+                    let x = crate::kalman::propagate(&self.models[i], &x0, (t - t_from).max(0.0));
                     let e = self.models[i].meas(&x, b) - z;
-                    err[i] = if e.is_finite() {
+                    *err_i = if e.is_finite() {
                         e.abs()
                     } else {
                         f64::INFINITY

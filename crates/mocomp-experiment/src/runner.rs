@@ -592,7 +592,7 @@ fn run_trial(
             .poll_scan(t, &mut scan)
             .map_err(|e| ExperimentError::Runtime(e.to_string()))?
         {
-            let mut d_s = 0.0;
+            // The measurement, whether a fault altered it, its processing time.
             let measured = if stream {
                 match frame.take() {
                     Some(fr) if fr.seq == scan.seq && fr.dropped => None,
@@ -609,8 +609,8 @@ fn run_trial(
                             )?;
                         }
                         let m = perception.finish(&scan)?;
-                        d_s = twin.draw_processing_s() + fr.spike_s;
-                        Some((m, fr.corrupt.is_some()))
+                        let d_s = twin.draw_processing_s() + fr.spike_s;
+                        Some((m, fr.corrupt.is_some(), d_s))
                     }
                     _ => {
                         return Err(ExperimentError::Runtime(format!(
@@ -621,12 +621,12 @@ fn run_trial(
                 }
             } else if !faults.drop_scan(scan.t_start_s) {
                 let (m, tampered) = perception.measure(&scan, &mut |l| faults.wrong_scan(l))?;
-                d_s = twin.draw_processing_s() + faults.latency_spike_s();
-                Some((m, tampered))
+                let d_s = twin.draw_processing_s() + faults.latency_spike_s();
+                Some((m, tampered, d_s))
             } else {
                 None
             };
-            if let Some((m, tampered)) = measured {
+            if let Some((m, tampered, d_s)) = measured {
                 observer.scan(trial, &scan)?;
                 // The B5-scan's measurement comes at the batch time, and
                 // none of its B-scans' samples after it.
