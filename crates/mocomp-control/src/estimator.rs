@@ -476,6 +476,11 @@ pub struct RetinaEstimator {
     early_from: Option<([[f64; N]; MODELS], f64, usize)>,
     /// An early sample left a filter non-finite: re-initialise at the scan.
     early_pending_init: bool,
+    /// The innovation (for the model in use, um) of the last sample of the
+    /// scan being fused that was rejected as an outlier, if any: later
+    /// samples of that scan off the same way are the same wrong
+    /// segmentation (see [`RetinaEstimator::fuse`]).
+    scan_outlier_um: Option<f64>,
     /// Time of the newest sample as the last whole scan left it.
     t_scan_s: f64,
 }
@@ -542,6 +547,7 @@ impl RetinaEstimator {
             early: [None; MAX_BSCANS],
             early_from: None,
             early_pending_init: false,
+            scan_outlier_um: None,
             t_scan_s: f64::NAN,
         })
     }
@@ -575,6 +581,7 @@ impl RetinaEstimator {
         self.early = [None; MAX_BSCANS];
         self.early_from = None;
         self.early_pending_init = false;
+        self.scan_outlier_um = None;
     }
 
     /// Whether the filter has been initialised.
@@ -747,6 +754,9 @@ impl RetinaEstimator {
         let dt = t - self.t_s;
         let mut ok = false;
         let mut pending_init = false;
+        // The innovation of the model in use (the best-scored active model:
+        // the pulse model may have been dropped since the scan began).
+        let (mut nu_best, mut best_score) = (f64::NAN, f64::INFINITY);
         let active = self.pulse_active;
         for (i, kf) in kfs.iter_mut().enumerate() {
             if i == PULSE && !active {
@@ -755,10 +765,35 @@ impl RetinaEstimator {
             let m = &self.models[i];
             kf.predict(m, dt);
             let nu = z - m.meas(&kf.x, b);
+            if self.score[i] < best_score {
+                best_score = self.score[i];
+                nu_best = nu;
+            }
             let sd = kf.innovation_sd(&m.h(&kf.x, b), r);
             if nu.is_finite() && (nu.abs() <= gate * sd || nu.abs() <= self.p.gate_floor_um) {
                 ok = true;
             }
+        }
+        // A wrongly segmented scan is wrong in all its B-scans, the same
+        // way. Its first samples are rejected, but each rejection lets the
+        // bank's uncertainty grow, and the widest model may accept a later
+        // one, which then steers every model (faults campaign, seed 23
+        // trial 3, streamed: B-scans 0-3 rejected at -104 um against a
+        // prediction of ~+10, B-scan 4 accepted by one kinematic model at
+        // 4.5 SD; the tip left the retina in the blackout that followed). A
+        // later sample of the scan off the model in use the same way (same
+        // sign, at least half the rejected innovation) corroborates that
+        // outlier and is rejected too; one that is not is judged on its own
+        // (one bad B-scan does not spoil the rest). A real motion change
+        // that every model missed is then rejected whole scans at a time,
+        // and re-acquired after `reacquire_after` of them, as before.
+        if let Some(nu0) = self.scan_outlier_um {
+            if nu_best * nu0 > 0.0 && nu_best.abs() >= 0.5 * nu0.abs() {
+                ok = false;
+            }
+        }
+        if !ok && nu_best.is_finite() {
+            self.scan_outlier_um = Some(nu_best);
         }
         for (i, kf) in kfs.iter_mut().enumerate() {
             if i == PULSE && !active {
@@ -815,8 +850,6 @@ impl RetinaEstimator {
     pub fn update(&mut self, obs: &RetinaObservation) -> ScanUpdate {
         let mut u = ScanUpdate::default();
         self.updates += 1;
-        // The bank before this scan: as the last whole scan left it, also
-        // when some of this scan's samples were fused early.
         // The bank before this scan: as the last whole scan left it, also
         // when some of this scan's samples were fused early (no copy of
         // the bank otherwise).
@@ -903,6 +936,7 @@ impl RetinaEstimator {
             }
         }
         self.early = [None; MAX_BSCANS];
+        self.scan_outlier_um = None;
         if u.rejected > 0 || u.initialised {
             self.before_last = None;
         }
@@ -1397,6 +1431,56 @@ mod tests {
         let after = est.predict(t + 0.05).unwrap().0;
         assert!((after - before).abs() < 1.0, "{before} -> {after}");
         assert!((after - f(t + 0.05)).abs() < 2.0);
+    }
+
+    /// Wrongly segmented scans (all five B-scans 80-120 um off) in a fast
+    /// heartbeat, fed B-scan by B-scan as a streaming pipeline does: once a
+    /// sample of a wrong scan is rejected, no later sample of that scan is
+    /// accepted. Each rejection lets the bank's uncertainty grow; without
+    /// the rule that a scan's samples off the same way as its rejected one
+    /// are the same outlier, a wide model accepted a later B-scan of 17 of
+    /// these 30 scans (27 samples, each then moving every model).
+    #[test]
+    fn a_wrong_scan_stays_rejected_in_all_its_bscans() {
+        let mut rng = Rng::new(5);
+        let wave = jittered_pulse(&mut rng, 0.05, 81.0);
+        let mut est = RetinaEstimator::new(EstimatorParams::default()).unwrap();
+        let offsets = [0.0, 2.0, -1.5, 3.0, 0.5];
+        let (mut t, mut k, mut wrong_scans, mut whole) = (0.0, 0, 0, 0);
+        while t < 38.0 {
+            let mut o = obs(t, &wave, &offsets, &mut rng);
+            let wrong = k > 90 && k % 8 == 0;
+            if wrong {
+                let d = [80.0, -100.0, 120.0, -90.0][wrong_scans % 4];
+                for v in o.dz_um.iter_mut().take(5) {
+                    *v += d;
+                }
+                wrong_scans += 1;
+            }
+            for (b, ts, z, _) in o.samples() {
+                // Not before the first scan initialised the bank.
+                assert!(est.fuse_early(b, ts, z) || k == 0);
+            }
+            if wrong {
+                let ok: Vec<bool> = est.early.iter().take(5).map(|e| e.unwrap().1).collect();
+                let first_rejected = ok.iter().position(|a| !a).unwrap_or(5);
+                assert!(
+                    ok[first_rejected..].iter().all(|a| !a),
+                    "wrong scan at {t:.2} s: accepted {ok:?}"
+                );
+                whole += usize::from(first_rejected == 0);
+            }
+            est.update(&o);
+            k += 1;
+            t += 0.1 + 0.03 * rng.range(0.0, 1.0);
+        }
+        assert!(wrong_scans >= 30, "{wrong_scans} wrong scans");
+        // The rest had their first B-scan accepted: it lay within some
+        // model's gate (an oscillator's prediction, by chance).
+        assert!(
+            whole >= wrong_scans - 2,
+            "{whole} of {wrong_scans} rejected whole"
+        );
     }
 
     /// A prediction made between two scans, corrected by the next scan's

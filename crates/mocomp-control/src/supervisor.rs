@@ -286,8 +286,10 @@ impl Supervisor {
     /// Takes a processed scan: judges its quality (enough ILM, and no
     /// implausible jump of the median ILM: more than the retina could move
     /// at `retina_speed_bound_um_per_s` since the last good scan, plus
-    /// `jump_margin_um`) and records where the tip is.
-    pub fn on_scan(&mut self, now_s: f64, m: &ScanMeasurement, robot: Option<TipPosition>) {
+    /// `jump_margin_um`) and records where the tip is. Returns whether the
+    /// scan was good (a task's own state machine, such as the insertion's,
+    /// must not act on a bad one).
+    pub fn on_scan(&mut self, now_s: f64, m: &ScanMeasurement, robot: Option<TipPosition>) -> bool {
         let enough =
             m.ilm_points >= self.p.min_ilm_points && m.ilm_coverage >= self.p.min_ilm_coverage;
         let plausible = match (m.ilm_median_um, self.last_good) {
@@ -339,6 +341,7 @@ impl Supervisor {
                 });
             }
         }
+        good
     }
 
     /// Filters a requested command at `now_s`; returns what to send and the

@@ -406,6 +406,16 @@ impl CommandLoop {
         log: &mut dyn FnMut(Fired),
     ) -> Result<ScanStep, ExperimentError> {
         let mut inserted = false;
+        // The supervisor judges the scan first: a scan it finds bad (too
+        // little ILM, an implausible jump) must not end the insertion. A
+        // wrongly segmented scan can put the tip's relative depth at the
+        // target while the tip is still above the ILM (faults campaign, seed
+        // 2 trial 5, streamed: the median ILM jumped 175 um, the depth read
+        // 0.39 at -0.1, and the pump started in the vitreous).
+        let good = match self.supervisor.as_mut() {
+            Some(s) => s.on_scan(t, m, robot),
+            None => true,
+        };
         self.requested = match self.phase {
             Phase::Warmup => {
                 self.controller.observe(t, m, robot);
@@ -441,7 +451,11 @@ impl CommandLoop {
                 let ins = self.insertion.as_mut().ok_or_else(|| {
                     ExperimentError::Runtime("insert phase without insertion controller".into())
                 })?;
-                self.insertion_cmd = ins.on_scan(m);
+                // On a bad scan the insertion coasts on its last command
+                // (the supervisor holds after `coast_scans` of them).
+                if good {
+                    self.insertion_cmd = ins.on_scan(m);
+                }
                 if ins.state() == InsertionState::Reached {
                     self.phase = Phase::Inject;
                     inserted = true;
@@ -461,9 +475,6 @@ impl CommandLoop {
             }
             Phase::Done => TipVelocity::ZERO,
         };
-        if let Some(s) = self.supervisor.as_mut() {
-            s.on_scan(t, m, robot);
-        }
         self.last_scan = Some(*m);
         let command = self.supervise(t, self.requested, robot, log);
         Ok(ScanStep { command, inserted })
@@ -726,5 +737,48 @@ mod tests {
             lp.on_scan(t, &scan(t - 0.06, z), None, &mut none).unwrap();
         }
         assert!(lp.engage_due(1.84), "the next regular turning point");
+    }
+
+    /// A wrongly segmented scan (the median ILM 180 um off in 0.1 s) that
+    /// reads the tip at the target depth does not end a supervised
+    /// insertion; the next good scan at that depth does. Unsupervised (the
+    /// paper's loop, as published) the wrong scan ends it.
+    #[test]
+    fn a_bad_scan_does_not_end_a_supervised_insertion() {
+        let mut none = |_: Fired| {};
+        let at = |t: f64, ilm_um: f64, depth: f64| ScanMeasurement {
+            relative_depth: Some(depth),
+            ..scan(t, ilm_um)
+        };
+        for predictive in [true, false] {
+            let mut cfg = crate::presets::preset("paper-injection").unwrap();
+            if predictive {
+                cfg.controller = crate::ControllerConfig::Predictive(Box::default());
+            }
+            let c = crate::runner::trial_controller(&cfg, 1).unwrap();
+            let ins = crate::runner::make_insertion(&cfg, (0.0, 1.0)).unwrap();
+            let mut lp = CommandLoop::new(&cfg, c, ins).unwrap();
+            assert_eq!(lp.supervisor().is_some(), predictive);
+            for (k, d) in [-0.3, -0.2, -0.1].into_iter().enumerate() {
+                let t = 0.1 * (k + 1) as f64;
+                lp.on_scan(t, &at(t - 0.05, 800.0, d), None, &mut none)
+                    .unwrap();
+            }
+            assert_eq!(lp.phase(), Phase::Insert);
+            let step = lp
+                .on_scan(0.4, &at(0.35, 620.0, 0.4), None, &mut none)
+                .unwrap();
+            if predictive {
+                assert!(!step.inserted);
+                assert_eq!(lp.phase(), Phase::Insert, "a bad scan ended the insertion");
+                let step = lp
+                    .on_scan(0.5, &at(0.45, 801.0, 0.4), None, &mut none)
+                    .unwrap();
+                assert!(step.inserted);
+            } else {
+                assert!(step.inserted, "unsupervised, every scan counts");
+            }
+            assert_eq!(lp.phase(), Phase::Inject);
+        }
     }
 }
