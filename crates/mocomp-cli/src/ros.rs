@@ -409,9 +409,14 @@ pub fn node(a: &NodeArgs) -> Result<()> {
     install_signal_handlers();
     let g = cfg.twin.geometry;
     let segmenter = segmenters().make(&cfg.segmenter, cfg.seed).map_err(user)?;
-    let mut worker = PerceptionWorker::new(Perception::new(segmenter, &g, cfg.seed), &g)?;
+    let perception = Perception::new(segmenter, &g, cfg.seed);
     let controller = trial_controller(&cfg, cfg.seed).map_err(user)?;
     let mut lp = CommandLoop::new(&cfg, controller, None).map_err(user)?;
+    // As the twin runner: B-scans stream only where the segmenter can take
+    // them one at a time and the controller uses them.
+    let stream =
+        cfg.pipeline.stream_bscans && perception.streams() && lp.controller().uses_bscans();
+    let mut worker = PerceptionWorker::new(perception, &g)?;
 
     let rn = a.ros.connect(&a.name)?;
     let who = rn.name().to_string();
@@ -462,9 +467,11 @@ pub fn node(a: &NodeArgs) -> Result<()> {
         mocomp_experiment::runner::segmenter_name(&cfg.segmenter)
     );
 
-    if cfg.pipeline.stream_bscans {
+    if stream {
+        eprintln!("{who}: B-scans stream: each is measured as it arrives");
+    } else if cfg.pipeline.stream_bscans {
         eprintln!(
-            "{who}: pipeline.stream_bscans: the node measures whole B5-scans (streaming B-scans is twin-only so far)"
+            "{who}: pipeline.stream_bscans: whole B5-scans are measured (the segmenter or the controller does not take single B-scans)"
         );
     }
     let t0 = wall_s();
@@ -474,6 +481,10 @@ pub fn node(a: &NodeArgs) -> Result<()> {
     let mut group: Vec<(f64, BScan)> = Vec::with_capacity(g.n_bscans);
     let mut align = FrameAlign::new(a.min_frame_gap);
     let mut seq = 0u64;
+    // Streaming: the B5-scan the B-scans now arriving belong to, and
+    // whether it is skipped (no buffer free when it began).
+    let mut stream_seq = 0u64;
+    let mut stream_skip = false;
     let mut latencies_ms: Vec<f64> = Vec::new();
     let mut scans_used = 0u64;
     let mut commands = 0u64;
@@ -585,6 +596,50 @@ pub fn node(a: &NodeArgs) -> Result<()> {
                 if !align.admit(stamp, group.is_empty()) {
                     continue;
                 }
+                if stream {
+                    // Each B-scan goes to the worker as it arrives; the
+                    // group only keeps the stamps (frame bookkeeping).
+                    if arrived - stamp > a.stale_after {
+                        problems.report(
+                            &who,
+                            "stale B-scan",
+                            &format!("{:.3} s old; its B5-scan is dropped", arrived - stamp),
+                        );
+                        align.lost(&mut group, Some(stamp));
+                        continue;
+                    }
+                    let slot = group.len();
+                    let mut buffer = None;
+                    if slot == 0 {
+                        buffer = worker.take_buffer();
+                        stream_skip = buffer.is_none();
+                        if stream_skip {
+                            problems.report(
+                                &who,
+                                "pipeline busy",
+                                &format!("{PIPELINE_DEPTH} B5-scans still being measured; B5-scan dropped"),
+                            );
+                        }
+                        stream_seq = seq;
+                        seq += 1;
+                    }
+                    group.push((stamp, BScan::zeros(0, 0)));
+                    if !stream_skip {
+                        worker.submit_bscan(BscanJob {
+                            seq: stream_seq,
+                            b: slot,
+                            stamp_s: stamp,
+                            image: b,
+                            buffer,
+                            arrived_s: arrived,
+                        })?;
+                    }
+                    if group.len() == g.n_bscans {
+                        group.clear();
+                        started |= !stream_skip;
+                    }
+                    continue;
+                }
                 group.push((stamp, b));
                 if group.len() < g.n_bscans {
                     continue;
@@ -622,8 +677,40 @@ pub fn node(a: &NodeArgs) -> Result<()> {
                 started = true;
                 worker.submit(scan, arrived)?;
             }
-            // Measured B5-scans reach the controller in order.
+            // Measured B5-scans (and streamed B-scans) reach the controller
+            // in order.
             while let Some(done) = worker.try_done()? {
+                let done = match done {
+                    Done::Scan(d) => d,
+                    Done::Bscan { seq, b, sample } => {
+                        let sample = sample.map_err(|e| anyhow!(e))?;
+                        if let Some((sample_t_s, dz_um)) = sample {
+                            let t = now();
+                            lp.on_bscan(t, b, sample_t_s, dz_um);
+                            if let Some(r) = recorder.as_mut() {
+                                r.record_event(&LoopEvent::Bscan {
+                                    trial: 0,
+                                    t_s: t,
+                                    seq,
+                                    b,
+                                    sample_t_s,
+                                    dz_um,
+                                })?;
+                            }
+                        }
+                        continue;
+                    }
+                    Done::Abandoned(scan) => {
+                        worker.recycle(scan);
+                        continue;
+                    }
+                };
+                if stream {
+                    // Recorded once measured (whole B5-scans: when sent).
+                    if let Some(r) = recorder.as_mut() {
+                        r.record_scan(0, &done.scan)?;
+                    }
+                }
                 let arrived = done.arrived_s;
                 let m = done.result.map_err(|e| anyhow!(e))?;
                 worker.recycle(done.scan);
@@ -778,17 +865,51 @@ impl FrameAlign {
 /// scan, and the planner, which plans 10 ms steps, rang at engagement
 /// (over ROS 11 um against 2.4 in process, `tests/ros_loop.rs`).
 struct PerceptionWorker {
-    jobs: Option<std::sync::mpsc::SyncSender<MeasureJob>>,
-    done: std::sync::mpsc::Receiver<MeasuredScan>,
+    jobs: Option<std::sync::mpsc::SyncSender<Job>>,
+    done: std::sync::mpsc::Receiver<Done>,
     /// Scan buffers not in the worker (reused: no allocation per scan).
     free: Vec<B5Scan>,
     handle: Option<std::thread::JoinHandle<()>>,
+}
+
+enum Job {
+    /// A whole B5-scan.
+    Whole(MeasureJob),
+    /// One B-scan of the B5-scan under way (`pipeline.stream_bscans`).
+    Bscan(BscanJob),
 }
 
 struct MeasureJob {
     scan: B5Scan,
     /// When the B5-scan's last B-scan arrived (node time, s).
     arrived_s: f64,
+}
+
+struct BscanJob {
+    /// The B5-scan it belongs to and its slot there.
+    seq: u64,
+    b: usize,
+    stamp_s: f64,
+    image: BScan,
+    /// With B-scan 0: the buffer its B5-scan is collected in.
+    buffer: Option<B5Scan>,
+    /// When it arrived (node time, s).
+    arrived_s: f64,
+}
+
+// Moved through a channel once per B-scan: boxing the scan would allocate
+// once per scan, which the per-scan path does not.
+#[allow(clippy::large_enum_variant)]
+enum Done {
+    Scan(MeasuredScan),
+    /// One B-scan's retinal sample `(t_s, dz_um)` (`None`: none measurable).
+    Bscan {
+        seq: u64,
+        b: usize,
+        sample: Result<Option<(f64, f64)>, mocomp_experiment::ExperimentError>,
+    },
+    /// A B5-scan left incomplete (a B-scan was lost): its buffer back.
+    Abandoned(B5Scan),
 }
 
 struct MeasuredScan {
@@ -803,19 +924,70 @@ const PIPELINE_DEPTH: usize = 3;
 
 impl PerceptionWorker {
     fn new(mut perception: Perception, g: &mocomp_core::ScanGeometry) -> Result<Self> {
-        let (jobs, jobs_rx) = std::sync::mpsc::sync_channel::<MeasureJob>(PIPELINE_DEPTH);
-        let (done_tx, done) = std::sync::mpsc::sync_channel::<MeasuredScan>(PIPELINE_DEPTH);
+        // Room for every job and result of PIPELINE_DEPTH B5-scans, B-scan
+        // by B-scan: the command thread never blocks on a full queue.
+        let n = g.n_bscans + 2;
+        let (jobs, jobs_rx) = std::sync::mpsc::sync_channel::<Job>(PIPELINE_DEPTH * n);
+        let (done_tx, done) = std::sync::mpsc::sync_channel::<Done>(PIPELINE_DEPTH * n);
         let handle = std::thread::Builder::new()
             .name("perception".into())
             .spawn(move || {
+                // The B5-scan being streamed in.
+                let mut frame: Option<B5Scan> = None;
                 for job in jobs_rx {
-                    let result = perception
-                        .measure(&job.scan, &mut |_| false)
-                        .map(|(m, _)| m);
-                    let out = MeasuredScan {
-                        scan: job.scan,
-                        arrived_s: job.arrived_s,
-                        result,
+                    let out = match job {
+                        Job::Whole(job) => {
+                            let result = perception
+                                .measure(&job.scan, &mut |_| false)
+                                .map(|(m, _)| m);
+                            Done::Scan(MeasuredScan {
+                                scan: job.scan,
+                                arrived_s: job.arrived_s,
+                                result,
+                            })
+                        }
+                        Job::Bscan(j) => {
+                            if let Some(buf) = j.buffer {
+                                if let Some(old) = frame.replace(buf) {
+                                    if done_tx.send(Done::Abandoned(old)).is_err() {
+                                        return;
+                                    }
+                                }
+                            }
+                            // A B-scan of a B5-scan never begun: nothing
+                            // to measure it with (the node does not send
+                            // one).
+                            let Some(f) = frame.as_mut().filter(|f| j.b < f.bscans.len()) else {
+                                continue;
+                            };
+                            f.seq = j.seq;
+                            f.t_bscan_s[j.b] = j.stamp_s;
+                            f.bscans[j.b] = j.image;
+                            let sample = perception.measure_bscan(f, j.b, None);
+                            let last = j.b + 1 == f.bscans.len();
+                            let bscan = Done::Bscan {
+                                seq: j.seq,
+                                b: j.b,
+                                sample,
+                            };
+                            if done_tx.send(bscan).is_err() {
+                                return;
+                            }
+                            if !last {
+                                continue;
+                            }
+                            f.t_start_s = f.t_bscan_s[0];
+                            f.t_end_s = f.t_bscan_s[j.b];
+                            let result = perception.finish(f);
+                            let Some(scan) = frame.take() else {
+                                continue;
+                            };
+                            Done::Scan(MeasuredScan {
+                                scan,
+                                arrived_s: j.arrived_s,
+                                result,
+                            })
+                        }
                     };
                     if done_tx.send(out).is_err() {
                         return;
@@ -838,23 +1010,34 @@ impl PerceptionWorker {
         self.free.pop()
     }
 
-    fn submit(&mut self, scan: B5Scan, arrived_s: f64) -> Result<()> {
+    fn send(&mut self, job: Job) -> Result<()> {
         let jobs = self
             .jobs
             .as_ref()
             .context("the perception thread is stopped")?;
-        jobs.send(MeasureJob { scan, arrived_s })
+        jobs.send(job)
             .map_err(|_| anyhow!("the perception thread stopped"))
     }
 
-    /// A measured scan, if one is ready (its buffer goes back with
-    /// [`Self::recycle`]).
-    fn try_done(&mut self) -> Result<Option<MeasuredScan>> {
-        match self.done.try_recv() {
-            Ok(m) => Ok(Some(m)),
-            Err(std::sync::mpsc::TryRecvError::Empty) => Ok(None),
-            Err(std::sync::mpsc::TryRecvError::Disconnected) => {
-                Err(anyhow!("the perception thread stopped"))
+    fn submit(&mut self, scan: B5Scan, arrived_s: f64) -> Result<()> {
+        self.send(Job::Whole(MeasureJob { scan, arrived_s }))
+    }
+
+    fn submit_bscan(&mut self, job: BscanJob) -> Result<()> {
+        self.send(Job::Bscan(job))
+    }
+
+    /// A result, if one is ready (a measured scan's buffer goes back with
+    /// [`Self::recycle`]; an abandoned one's is recycled here).
+    fn try_done(&mut self) -> Result<Option<Done>> {
+        loop {
+            match self.done.try_recv() {
+                Ok(Done::Abandoned(scan)) => self.recycle(scan),
+                Ok(d) => return Ok(Some(d)),
+                Err(std::sync::mpsc::TryRecvError::Empty) => return Ok(None),
+                Err(std::sync::mpsc::TryRecvError::Disconnected) => {
+                    return Err(anyhow!("the perception thread stopped"))
+                }
             }
         }
     }
@@ -1272,7 +1455,7 @@ mod tests {
         assert!(w.take_buffer().is_none(), "the pipeline is full");
         let mut back = Vec::new();
         while back.len() < PIPELINE_DEPTH {
-            if let Some(done) = w.try_done().unwrap() {
+            if let Some(Done::Scan(done)) = w.try_done().unwrap() {
                 assert!(done.result.is_ok(), "{:?}", done.result.err());
                 back.push((done.scan.seq, done.arrived_s));
                 w.recycle(done.scan);
@@ -1283,5 +1466,96 @@ mod tests {
         let expected: Vec<(u64, f64)> = (0..PIPELINE_DEPTH).map(|k| (k as u64, k as f64)).collect();
         assert_eq!(back, expected);
         assert!(w.take_buffer().is_some(), "buffers are recycled");
+    }
+
+    /// Streamed B-scan by B-scan, the perception thread hands back each
+    /// B-scan's sample, then the B5-scan's measurement, equal to that of
+    /// the same scan sent whole; a B5-scan left incomplete gives its buffer
+    /// back when the next one begins.
+    #[test]
+    fn the_perception_thread_streams_b_scans() {
+        let spec = mocomp_twin::TwinSpec::default();
+        let motion = Motion::new(
+            &mocomp_twin::MotionSpec::Sinusoid {
+                amplitude_um: 100.0,
+                period_s: 5.0,
+                phase_rad: 0.0,
+                random_phase: false,
+            },
+            5,
+            20.0,
+        )
+        .unwrap();
+        let mut twin = Twin::new(&spec, motion, 5, true).unwrap();
+        twin.place_tip_above_ilm(250.0);
+        let g = *twin.geometry();
+        let worker = |g: &mocomp_core::ScanGeometry| {
+            let seg = segmenters().make(&SegmenterConfig::Classical, 1).unwrap();
+            PerceptionWorker::new(Perception::new(seg, g, 1), g).unwrap()
+        };
+        let (mut ws, mut ww) = (worker(&g), worker(&g));
+        let wait = |w: &mut PerceptionWorker| loop {
+            if let Some(d) = w.try_done().unwrap() {
+                return d;
+            }
+            std::thread::sleep(Duration::from_millis(1));
+        };
+        let mut scan = B5Scan::allocate(&g, true);
+        let mut frames = 0u64;
+        while frames < 6 {
+            let now = twin.now_s() + mocomp_twin::DT_S;
+            twin.advance_to(now);
+            if !twin.poll_scan(now, &mut scan).unwrap() {
+                continue;
+            }
+            // Frame 2 loses its last two B-scans.
+            let sent = if frames == 2 { 3 } else { g.n_bscans };
+            for b in 0..sent {
+                let buffer = if b == 0 { ws.take_buffer() } else { None };
+                assert!(b > 0 || buffer.is_some(), "a free buffer");
+                ws.submit_bscan(BscanJob {
+                    seq: scan.seq,
+                    b,
+                    stamp_s: scan.t_bscan_s[b],
+                    image: scan.bscans[b].clone(),
+                    buffer,
+                    arrived_s: now,
+                })
+                .unwrap();
+                match wait(&mut ws) {
+                    Done::Bscan {
+                        seq,
+                        b: got,
+                        sample,
+                    } => {
+                        assert_eq!((seq, got), (scan.seq, b));
+                        assert!(sample.unwrap().is_some_and(|(_, dz)| dz.is_finite()));
+                    }
+                    _ => panic!("expected B-scan {b}'s sample"),
+                }
+            }
+            if sent == g.n_bscans {
+                let Done::Scan(a) = wait(&mut ws) else {
+                    panic!("expected the B5-scan");
+                };
+                let mut whole = ww.take_buffer().unwrap();
+                whole.clone_from(&scan);
+                // Its start and end as the node stamps a B5-scan.
+                whole.t_start_s = scan.t_bscan_s[0];
+                whole.t_end_s = scan.t_bscan_s[g.n_bscans - 1];
+                ww.submit(whole, now).unwrap();
+                let Done::Scan(b) = wait(&mut ww) else {
+                    panic!("expected the B5-scan");
+                };
+                let (ma, mb) = (a.result.unwrap(), b.result.unwrap());
+                assert_eq!(format!("{ma:?}"), format!("{mb:?}"), "scan {}", scan.seq);
+                ws.recycle(a.scan);
+                ww.recycle(b.scan);
+            }
+            frames += 1;
+        }
+        // The incomplete B5-scan's buffer came back: all are free again.
+        let free: Vec<B5Scan> = std::iter::from_fn(|| ws.take_buffer()).collect();
+        assert_eq!(free.len(), PIPELINE_DEPTH);
     }
 }

@@ -101,12 +101,29 @@ const TWIN_NODE_SERVO_S: f64 = 0.005;
 
 #[test]
 fn twin_node_and_node_close_the_loop_over_a_real_master() {
+    close_the_loop("ros_loop", "");
+}
+
+/// The same loop with B-scans streamed (`pipeline.stream_bscans`): the node
+/// measures each B-scan as it arrives and the predictive controller fuses
+/// its sample before the B5-scan is complete; its recording replays to the
+/// same commands.
+#[test]
+fn the_node_streams_b_scans_when_asked() {
+    close_the_loop("ros_loop_stream", "[pipeline]\nstream_bscans = true\n");
+}
+
+/// Runs `twin-node` and `node` on `CONFIG` plus `extra` (TOML appended),
+/// checks the loop over ROS against the same run in process, and replays
+/// the node's recording.
+fn close_the_loop(name: &str, extra: &str) {
     let _g = SERIAL.lock().unwrap_or_else(|p| p.into_inner());
     let Some(m) = master() else { return };
     let uri = m.uri.clone();
-    let d = tmp("ros_loop");
+    let d = tmp(name);
+    let config = format!("{CONFIG}\n{extra}");
     let cfg = d.join("loop.toml");
-    std::fs::write(&cfg, CONFIG).unwrap();
+    std::fs::write(&cfg, &config).unwrap();
     let cfg_s = cfg.to_str().unwrap();
     // The twin's robot latency models ROS-over-TCP plus a servo cycle
     // (docs/twin.md); between the two processes the transport is real, so
@@ -114,7 +131,7 @@ fn twin_node_and_node_close_the_loop_over_a_real_master() {
     let twin_cfg = d.join("twin.toml");
     std::fs::write(
         &twin_cfg,
-        format!("{CONFIG}\n[twin.robot]\nlatency_s = {TWIN_NODE_SERVO_S}\n"),
+        format!("{config}\n[twin.robot]\nlatency_s = {TWIN_NODE_SERVO_S}\n"),
     )
     .unwrap();
     let twin_stats = d.join("twin.json");
@@ -232,7 +249,7 @@ fn twin_node_and_node_close_the_loop_over_a_real_master() {
     let cfg_in = d.join("inproc.toml");
     std::fs::write(
         &cfg_in,
-        format!("{CONFIG}\n[twin.timing]\nprocessing_s = {p50_s}\n"),
+        format!("{config}\n[twin.timing]\nprocessing_s = {p50_s}\n"),
     )
     .unwrap();
     let out = d.join("inproc");
@@ -279,6 +296,19 @@ fn twin_node_and_node_close_the_loop_over_a_real_master() {
     assert!(n > 500, "{r}");
     assert_eq!(r["report"]["identical"].as_u64(), Some(n), "{r}");
     assert_eq!(r["complete"].as_bool(), Some(true), "{r}");
+    let streamed = r["report"]["bscans_reused"].as_u64().unwrap();
+    let log = std::fs::read_to_string(d.join("node.log")).unwrap();
+    if extra.is_empty() {
+        assert_eq!(streamed, 0, "{r}");
+    } else {
+        // About five per B5-scan.
+        let scans = nd["scans"].as_u64().unwrap();
+        assert!(
+            streamed >= 4 * scans,
+            "{streamed} B-scans for {scans} B5-scans: {r}"
+        );
+        assert!(log.contains("B-scans stream"), "{log}");
+    }
     std::fs::remove_file(&rec).unwrap();
 }
 

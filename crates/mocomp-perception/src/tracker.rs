@@ -136,6 +136,12 @@ pub struct RetinaTracker {
     /// Valid scans folded into the template so far.
     scans_in: u32,
     diffs: Vec<f64>,
+    /// The scan under way's ILM rows and displacement (rows; NaN: no
+    /// sample) per B-scan, folded into the template when it ends: a B5-scan
+    /// abandoned part-way (a B-scan lost over ROS) leaves the template as
+    /// it was, as if never seen.
+    pending_rows: Vec<i16>,
+    pending_d: [f64; MAX_BSCANS],
 }
 
 impl RetinaTracker {
@@ -151,6 +157,8 @@ impl RetinaTracker {
             counts: vec![0; n_bscans * g.a_scans],
             scans_in: 0,
             diffs: Vec::with_capacity(g.a_scans),
+            pending_rows: vec![-1; n_bscans * g.a_scans],
+            pending_d: [f64::NAN; MAX_BSCANS],
         }
     }
 
@@ -159,6 +167,7 @@ impl RetinaTracker {
         self.template.fill(f64::NAN);
         self.counts.fill(0);
         self.scans_in = 0;
+        self.pending_d = [f64::NAN; MAX_BSCANS];
     }
 
     /// Registers the ILM rows of one B5-scan (`ilm[b * a_scans + c]`, `-1`
@@ -202,6 +211,9 @@ impl RetinaTracker {
         out: &mut RetinaObservation,
     ) -> bool {
         let n = self.a_scans;
+        if let Some(d) = self.pending_d.get_mut(b) {
+            *d = f64::NAN;
+        }
         if b >= self.n_bscans.min(MAX_BSCANS) || line.len() != n {
             return false;
         }
@@ -245,30 +257,42 @@ impl RetinaTracker {
             .filter(|&&r| r >= 0)
             .count()
             .min(u16::MAX as usize) as u16;
-        // Template upkeep: average while building, then only fill columns
-        // never seen before (frozen, hence anchored).
-        let tpl = &mut self.template[b * n..(b + 1) * n];
-        let cnt = &mut self.counts[b * n..(b + 1) * n];
-        for c in 0..n {
-            let r = line[c];
-            if r < 0 {
-                continue;
-            }
-            let v = r as f64 - d;
-            if !tpl[c].is_finite() {
-                tpl[c] = v;
-                cnt[c] = 1;
-            } else if scan.building && (v - tpl[c]).abs() <= self.p.trim_rows {
-                cnt[c] += 1;
-                tpl[c] += (v - tpl[c]) / cnt[c] as f64;
-            }
-        }
+        self.pending_rows[b * n..(b + 1) * n].copy_from_slice(line);
+        self.pending_d[b] = d;
         true
     }
 
     /// Ends the B5-scan `out` holds: it counts towards the template if any
     /// of its B-scans gave a sample.
     pub fn end_scan(&mut self, scan: &ScanInProgress, out: &RetinaObservation) {
+        // Template upkeep: average while building, then only fill columns
+        // never seen before (frozen, hence anchored). Each B-scan's template
+        // is its own: folding them in here gives what folding each in
+        // after its registration gave.
+        let a = self.a_scans;
+        for b in 0..self.n_bscans.min(MAX_BSCANS) {
+            let d = std::mem::replace(&mut self.pending_d[b], f64::NAN);
+            if !d.is_finite() {
+                continue;
+            }
+            let line = &self.pending_rows[b * a..(b + 1) * a];
+            let tpl = &mut self.template[b * a..(b + 1) * a];
+            let cnt = &mut self.counts[b * a..(b + 1) * a];
+            for c in 0..a {
+                let r = line[c];
+                if r < 0 {
+                    continue;
+                }
+                let v = r as f64 - d;
+                if !tpl[c].is_finite() {
+                    tpl[c] = v;
+                    cnt[c] = 1;
+                } else if scan.building && (v - tpl[c]).abs() <= self.p.trim_rows {
+                    cnt[c] += 1;
+                    tpl[c] += (v - tpl[c]) / cnt[c] as f64;
+                }
+            }
+        }
         let n = out.n.min(MAX_BSCANS);
         if scan.building && out.dz_um[..n].iter().any(|d| d.is_finite()) {
             self.scans_in += 1;
