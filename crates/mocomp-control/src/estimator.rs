@@ -1438,8 +1438,10 @@ mod tests {
     /// sample of a wrong scan is rejected, no later sample of that scan is
     /// accepted. Each rejection lets the bank's uncertainty grow; without
     /// the rule that a scan's samples off the same way as its rejected one
-    /// are the same outlier, a wide model accepted a later B-scan of 17 of
-    /// these 30 scans (27 samples, each then moving every model).
+    /// are the same outlier, a wide model accepted later B-scans of 24 of
+    /// these 30 scans (40 samples, each then moving every model); with it,
+    /// none (one scan's first two B-scans were accepted: they lay within
+    /// some model's gate, by chance, before any was rejected).
     #[test]
     fn a_wrong_scan_stays_rejected_in_all_its_bscans() {
         let mut rng = Rng::new(5);
