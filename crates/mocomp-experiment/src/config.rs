@@ -299,10 +299,11 @@ pub struct PipelineConfig {
     /// compares whole scans and runs as before), and a segmenter that works
     /// per B-scan (classical, oracle; the UNet places its band crop from
     /// the whole B5-scan, so with it scans are processed whole). The twin
-    /// runner streams; the ROS node processes whole B5-scans still. Off by
-    /// default: it helps the fault-free presets (physio-supine max 18.8 ->
-    /// 11.9 um) but costs injections in the fault campaign (vitreous 9 of
-    /// 280 against 1; docs/control.md, section 1).
+    /// runner and the ROS node stream. Off by default: it helps the
+    /// fault-free presets (physio-supine max 18.8 -> 11.9 um) but loses a
+    /// little in the fault campaign (seeds 1-40: 242 successes of 280
+    /// against 245, 4 into the vitreous against 2; docs/control.md,
+    /// "Faults").
     pub stream_bscans: bool,
 }
 
