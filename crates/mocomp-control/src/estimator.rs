@@ -18,7 +18,8 @@
 //!
 //! Outliers: a sample whose innovation exceeds `gate_sigmas` SDs (and
 //! `gate_floor_um`) is rejected, so a wrongly segmented scan does not steer
-//! the robot. After `reacquire_after` consecutive scans with every sample
+//! the robot; a later sample of the same scan off the same way is that
+//! scan's outlier too (see `fuse`). After `reacquire_after` consecutive scans with every sample
 //! rejected the filter re-initialises on the new data (the motion really
 //! changed).
 
