@@ -24,6 +24,14 @@ pub const PRESETS: &[(&str, &str)] = &[
         "physio-seated",
         include_str!("../presets/physio-seated.toml"),
     ),
+    (
+        "physio-supine-windkessel",
+        include_str!("../presets/physio-supine-windkessel.toml"),
+    ),
+    (
+        "physio-seated-windkessel",
+        include_str!("../presets/physio-seated-windkessel.toml"),
+    ),
 ];
 
 /// The parsed preset `name`.

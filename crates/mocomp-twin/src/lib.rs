@@ -14,7 +14,7 @@ pub mod timing;
 mod twin;
 
 pub use anatomy::{AnatomySpec, Eye};
-pub use motion::{parse_trajectory_csv, Motion, MotionSpec};
+pub use motion::{parse_trajectory_csv, HeartModel, Motion, MotionSpec};
 pub use render::{NeedlePose, Renderer, NEEDLE_BAND_ROWS, RPE_BAND_ROWS};
 pub use robot::RobotSpec;
 pub use timing::TimingSpec;

@@ -15,6 +15,22 @@ use mocomp_core::Rng;
 use serde::{Deserialize, Serialize};
 use std::f64::consts::TAU;
 
+/// How the heartbeat's waveform follows the beat-to-beat period.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum HeartModel {
+    /// Each beat's whole waveform stretches to its own period (the model
+    /// until session 15). The progress of a beat's rise then tells when
+    /// the next beat will come, which a real heart does not.
+    #[default]
+    Stretched,
+    /// A two-element windkessel driven by each beat's ejection: the
+    /// ejection keeps its duration from beat to beat, the volume decays
+    /// between beats, and the next beat starts after its own period. A
+    /// beat's rise and fall carry nothing about when the next one comes.
+    Windkessel,
+}
+
 /// Configuration of the eye's axial motion.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(tag = "kind", rename_all = "snake_case", deny_unknown_fields)]
@@ -45,6 +61,9 @@ pub enum MotionSpec {
         period_cv: f64,
         /// Cycle-to-cycle coefficient of variation of both amplitudes.
         amplitude_cv: f64,
+        /// How a beat's timing varies (see [`HeartModel`]).
+        #[serde(default)]
+        heart_model: HeartModel,
     },
     /// A recorded trajectory.
     Recorded {
@@ -86,6 +105,7 @@ impl MotionSpec {
                 heart_period_s,
                 period_cv,
                 amplitude_cv,
+                ..
             } => {
                 for (f, v) in [
                     ("total_amplitude_um", *total_amplitude_um),
@@ -220,6 +240,7 @@ impl Motion {
                 heart_period_s,
                 period_cv,
                 amplitude_cv,
+                heart_model,
             } => {
                 let total = rng
                     .gauss(*total_amplitude_um, *total_amplitude_sd_um)
@@ -236,15 +257,27 @@ impl Motion {
                 );
                 // Its own stream: the heartbeat does not depend on how
                 // many breaths the table holds (its length).
-                let heart = quasi_periodic(
-                    &mut Rng::derive(seed, "motion-heart"),
-                    n,
-                    total * heart_share,
-                    *heart_period_s,
-                    *period_cv,
-                    *amplitude_cv,
-                    heart_wave,
-                );
+                let heart_rng = &mut Rng::derive(seed, "motion-heart");
+                let amp = total * heart_share;
+                let heart = match heart_model {
+                    HeartModel::Stretched => quasi_periodic(
+                        heart_rng,
+                        n,
+                        amp,
+                        *heart_period_s,
+                        *period_cv,
+                        *amplitude_cv,
+                        heart_wave,
+                    ),
+                    HeartModel::Windkessel => windkessel(
+                        heart_rng,
+                        n,
+                        amp,
+                        *heart_period_s,
+                        *period_cv,
+                        *amplitude_cv,
+                    ),
+                };
                 Realised::Table {
                     dt_s: TABLE_DT_S,
                     z_um: breath.iter().zip(&heart).map(|(b, h)| b + h).collect(),
@@ -356,6 +389,100 @@ fn quasi_periodic(
     out
 }
 
+/// Left-ventricular ejection time at a heart rate, s: 413 - 1.7 HR ms
+/// (men; women 418 - 1.6 HR), the systolic-time-interval regression of
+/// Weissler et al. (Circulation 1968; reviewed by Lewis et al., Circulation
+/// 56:146, 1977). 311 ms at 60 beats per minute: the same share of the
+/// beat as [`heart_wave`]'s rise (0.30).
+fn ejection_s(period_s: f64) -> f64 {
+    (0.413 - 0.0017 * 60.0 / period_s).clamp(0.1, 0.8 * period_s)
+}
+
+/// Decay time constant of the windkessel between beats, s: the order of
+/// the arterial tree's RC (1.5-2 s; Westerhof et al., "The arterial
+/// Windkessel", Med Biol Eng Comput 47:131, 2009). The choroid's own is
+/// not published; assumed.
+const WINDKESSEL_TAU_S: f64 = 1.5;
+
+/// Simulated time before `t = 0` so that the windkessel is in its steady
+/// state when the run starts (several decay time constants), s.
+const WINDKESSEL_WARMUP_S: f64 = 10.0;
+
+/// A heartbeat from a two-element windkessel: `z' = -z / tau + q(t)`, each
+/// beat's ejection `q` a half sine of fixed duration ([`ejection_s`] at the
+/// mean period) and its own drawn size, beats its own drawn period apart.
+/// Scaled so that a strictly periodic train at the mean period has the
+/// peak-to-peak excursion of [`heart_wave`] times `amp`, with zero mean.
+/// Draws period then amplitude per beat, as [`quasi_periodic`].
+fn windkessel(
+    rng: &mut Rng,
+    n: usize,
+    amp: f64,
+    period_s: f64,
+    period_cv: f64,
+    amp_cv: f64,
+) -> Vec<f64> {
+    let draw_p = |rng: &mut Rng| (period_s * (1.0 + period_cv * rng.normal())).max(0.3 * period_s);
+    let draw_a = |rng: &mut Rng| (1.0 + amp_cv * rng.normal()).max(0.0);
+    let t_ej = ejection_s(period_s);
+    let dt = TABLE_DT_S;
+    let decay = (-dt / WINDKESSEL_TAU_S).exp();
+    // One step of the windkessel under ejection flow `q` (exact for q
+    // constant over the step).
+    let step = |z: f64, q: f64| z * decay + q * WINDKESSEL_TAU_S * (1.0 - decay);
+    let flow = |since_onset_s: f64, size: f64| {
+        if (0.0..t_ej).contains(&since_onset_s) {
+            size * (std::f64::consts::PI * since_onset_s / t_ej).sin()
+        } else {
+            0.0
+        }
+    };
+    // Unit response: a strictly periodic train at the mean period, run to
+    // its steady state; its excursion and mean scale the real train.
+    let per = (period_s / dt).round().max(1.0) as usize;
+    let (mut z, mut lo, mut hi, mut sum) = (0.0, f64::INFINITY, f64::NEG_INFINITY, 0.0);
+    let cycles = (WINDKESSEL_WARMUP_S / period_s).ceil() as usize + 1;
+    for c in 0..cycles {
+        for k in 0..per {
+            z = step(z, flow(k as f64 * dt, 1.0));
+            if c + 1 == cycles {
+                lo = lo.min(z);
+                hi = hi.max(z);
+                sum += z;
+            }
+        }
+    }
+    let (ptp, mean) = (hi - lo, sum / per as f64);
+    let (wlo, whi) = (0..3600).fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), i| {
+        let w = heart_wave(TAU * i as f64 / 3600.0);
+        (a.min(w), b.max(w))
+    });
+    let scale = if ptp > 0.0 {
+        amp * (whi - wlo) / ptp
+    } else {
+        0.0
+    };
+    // The real train: the first beat at a random phase before the warm-up.
+    let mut out = Vec::with_capacity(n);
+    let warm = (WINDKESSEL_WARMUP_S / dt).round() as usize;
+    let mut onset_s = -rng.range(0.0, period_s);
+    let (mut next_s, mut size) = (onset_s + draw_p(rng), draw_a(rng));
+    let mut z = 0.0;
+    for i in 0..warm + n {
+        let t = i as f64 * dt;
+        if t >= next_s {
+            onset_s = next_s;
+            next_s = onset_s + draw_p(rng);
+            size = draw_a(rng);
+        }
+        z = step(z, flow(t - onset_s, size));
+        if i >= warm {
+            out.push(scale * (z - mean));
+        }
+    }
+    out
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -388,6 +515,7 @@ mod tests {
             heart_period_s: 1.0,
             period_cv: 0.05,
             amplitude_cv: 0.05,
+            heart_model: HeartModel::Stretched,
         };
         let a = Motion::new(&spec, 4, 30.0).unwrap();
         let b = Motion::new(&spec, 4, 30.0).unwrap();
@@ -403,6 +531,81 @@ mod tests {
             half_pp > 50.0 && half_pp < 130.0,
             "half peak-to-peak {half_pp}"
         );
+    }
+
+    /// Heart only, 1 s mean period, period varying by `cv` per beat.
+    fn heart(model: HeartModel, cv: f64) -> MotionSpec {
+        MotionSpec::Physiological {
+            total_amplitude_um: 60.0,
+            total_amplitude_sd_um: 0.0,
+            heart_share: 1.0,
+            breathing_period_s: 5.0,
+            heart_period_s: 1.0,
+            period_cv: cv,
+            amplitude_cv: 0.0,
+            heart_model: model,
+        }
+    }
+
+    /// Each beat's rise (foot to peak) and its period, s, from 1 ms samples.
+    fn rises_and_periods(m: &Motion, secs: f64) -> (Vec<f64>, Vec<f64>) {
+        let n = (secs / 1e-3) as usize;
+        let v: Vec<f64> = (0..n).map(|i| m.v_um_per_s(i as f64 * 1e-3)).collect();
+        let (mut feet, mut peaks) = (Vec::new(), Vec::new());
+        for i in 1..n {
+            // The foot: the velocity turns from falling to a fast rise.
+            if v[i - 1] < 0.0 && v[i] >= 0.0 {
+                feet.push(i as f64 * 1e-3);
+            }
+            if v[i - 1] > 0.0 && v[i] <= 0.0 {
+                peaks.push(i as f64 * 1e-3);
+            }
+        }
+        let mut rises = Vec::new();
+        for &f in &feet {
+            if let Some(&p) = peaks.iter().find(|&&p| p > f) {
+                rises.push(p - f);
+            }
+        }
+        let periods = feet.windows(2).map(|w| w[1] - w[0]).collect();
+        (rises, periods)
+    }
+
+    #[test]
+    fn a_windkessel_beat_keeps_its_rise_whatever_its_period() {
+        // Strictly periodic: the same excursion as the stretched waveform.
+        let wk = Motion::new(&heart(HeartModel::Windkessel, 0.0), 3, 20.0).unwrap();
+        let st = Motion::new(&heart(HeartModel::Stretched, 0.0), 3, 20.0).unwrap();
+        let pp = |m: &Motion| {
+            let z: Vec<f64> = (0..20000).map(|i| m.z_um(i as f64 * 1e-3)).collect();
+            z.iter().cloned().fold(f64::MIN, f64::max) - z.iter().cloned().fold(f64::MAX, f64::min)
+        };
+        let (a, b) = (pp(&wk), pp(&st));
+        assert!((a - b).abs() < 0.02 * b, "peak-to-peak {a} against {b}");
+        // Periods varying by 10 %: the windkessel's rise stays within a few
+        // ms (its ejection has a fixed duration); the stretched one's
+        // follows each period (0.3 of it, mixed with the next one's: its
+        // period changes mid-rise, ~19 ms SD here).
+        let spread = |model| {
+            let m = Motion::new(&heart(model, 0.1), 5, 60.0).unwrap();
+            let (r, p) = rises_and_periods(&m, 60.0);
+            assert!(p.len() > 40, "{} beats", p.len());
+            let sd_p = sd(&p);
+            (sd(&r), sd_p)
+        };
+        let (rise_wk, per_wk) = spread(HeartModel::Windkessel);
+        let (rise_st, per_st) = spread(HeartModel::Stretched);
+        assert!(
+            per_wk > 0.07 && per_st > 0.07,
+            "periods vary: {per_wk} {per_st}"
+        );
+        assert!(rise_wk < 0.005, "windkessel rise SD {rise_wk} s");
+        assert!(rise_st > 0.015, "stretched rise SD {rise_st} s");
+    }
+
+    fn sd(x: &[f64]) -> f64 {
+        let m = x.iter().sum::<f64>() / x.len() as f64;
+        (x.iter().map(|v| (v - m) * (v - m)).sum::<f64>() / x.len() as f64).sqrt()
     }
 
     #[test]
