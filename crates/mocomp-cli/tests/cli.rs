@@ -43,6 +43,8 @@ fn presets_lists_the_paper_experiments() {
         "paper-injection",
         "physio-supine",
         "physio-seated",
+        "physio-supine-windkessel",
+        "physio-seated-windkessel",
     ] {
         assert!(s.contains(p), "{p} missing from:\n{s}");
     }
