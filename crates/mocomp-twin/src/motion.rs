@@ -3,7 +3,9 @@
 //! - [`MotionSpec::Sinusoid`]: the paper's piezo linear stage, "closely
 //!   following a perfect sine wave" (period 5 s; 25, 50, 100 um).
 //! - [`MotionSpec::Physiological`]: breathing plus heartbeat with cycle-to-
-//!   cycle rate and amplitude variability. Defaults from the paper's
+//!   cycle rate and amplitude variability; the heartbeat either stretches
+//!   its whole waveform to each beat's period or comes from a windkessel
+//!   whose ejection keeps its duration ([`HeartModel`]). Defaults from the paper's
 //!   introduction (`../shared/reference/authors-setup.md`, Physiology): total
 //!   axial amplitude 81 +- 3.5 um seated or 21.3 +- 8 um lying down, heartbeat
 //!   ~1 Hz, breathing ~5 s.
