@@ -251,34 +251,26 @@ impl Motion {
                 let breath = quasi_periodic(
                     &mut rng,
                     n,
-                    total * (1.0 - heart_share),
-                    *breathing_period_s,
-                    *period_cv,
-                    *amplitude_cv,
+                    &Cycles {
+                        amp: total * (1.0 - heart_share),
+                        period_s: *breathing_period_s,
+                        period_cv: *period_cv,
+                        amp_cv: *amplitude_cv,
+                    },
                     breath_wave,
                 );
                 // Its own stream: the heartbeat does not depend on how
                 // many breaths the table holds (its length).
                 let heart_rng = &mut Rng::derive(seed, "motion-heart");
-                let amp = total * heart_share;
+                let beats = Cycles {
+                    amp: total * heart_share,
+                    period_s: *heart_period_s,
+                    period_cv: *period_cv,
+                    amp_cv: *amplitude_cv,
+                };
                 let heart = match heart_model {
-                    HeartModel::Stretched => quasi_periodic(
-                        heart_rng,
-                        n,
-                        amp,
-                        *heart_period_s,
-                        *period_cv,
-                        *amplitude_cv,
-                        heart_wave,
-                    ),
-                    HeartModel::Windkessel => windkessel(
-                        heart_rng,
-                        n,
-                        amp,
-                        *heart_period_s,
-                        *period_cv,
-                        *amplitude_cv,
-                    ),
+                    HeartModel::Stretched => quasi_periodic(heart_rng, n, &beats, heart_wave),
+                    HeartModel::Windkessel => windkessel(heart_rng, n, &beats),
                 };
                 Realised::Table {
                     dt_s: TABLE_DT_S,
@@ -358,21 +350,35 @@ fn heart_wave(phase: f64) -> f64 {
     0.8 * phase.sin() + 0.3 * (2.0 * phase - 0.6).sin() + 0.12 * (3.0 * phase - 1.2).sin()
 }
 
-/// A quasi-periodic signal: each cycle draws its period and amplitude.
-fn quasi_periodic(
-    rng: &mut Rng,
-    n: usize,
+/// The cycles of a quasi-periodic signal: mean amplitude and period, and
+/// their cycle-to-cycle coefficients of variation.
+struct Cycles {
     amp: f64,
     period_s: f64,
     period_cv: f64,
     amp_cv: f64,
-    wave: fn(f64) -> f64,
-) -> Vec<f64> {
+}
+
+impl Cycles {
+    /// One cycle's period (at least 0.3 of the mean).
+    fn period(&self, rng: &mut Rng) -> f64 {
+        (self.period_s * (1.0 + self.period_cv * rng.normal())).max(0.3 * self.period_s)
+    }
+    /// One cycle's amplitude (not negative).
+    fn amplitude(&self, rng: &mut Rng) -> f64 {
+        (self.amp * (1.0 + self.amp_cv * rng.normal())).max(0.0)
+    }
+    /// One cycle's amplitude relative to the mean (not negative).
+    fn relative_amplitude(&self, rng: &mut Rng) -> f64 {
+        (1.0 + self.amp_cv * rng.normal()).max(0.0)
+    }
+}
+
+/// A quasi-periodic signal: each cycle draws its period and amplitude.
+fn quasi_periodic(rng: &mut Rng, n: usize, c: &Cycles, wave: fn(f64) -> f64) -> Vec<f64> {
     let mut out = Vec::with_capacity(n);
     let mut phase = rng.range(0.0, TAU);
-    let draw_p = |rng: &mut Rng| (period_s * (1.0 + period_cv * rng.normal())).max(0.3 * period_s);
-    let draw_a = |rng: &mut Rng| (amp * (1.0 + amp_cv * rng.normal())).max(0.0);
-    let (mut p, mut a) = (draw_p(rng), draw_a(rng));
+    let (mut p, mut a) = (c.period(rng), c.amplitude(rng));
     let (mut a_prev, mut cycle_pos) = (a, phase / TAU);
     for _ in 0..n {
         // Blend amplitude within the cycle so z(t) stays continuous.
@@ -384,8 +390,8 @@ fn quasi_periodic(
             phase -= TAU;
             cycle_pos = 0.0;
             a_prev = a;
-            p = draw_p(rng);
-            a = draw_a(rng);
+            p = c.period(rng);
+            a = c.amplitude(rng);
         }
     }
     out
@@ -414,18 +420,10 @@ const WINDKESSEL_WARMUP_S: f64 = 10.0;
 /// beat's ejection `q` a half sine of fixed duration ([`ejection_s`] at the
 /// mean period) and its own drawn size, beats its own drawn period apart.
 /// Scaled so that a strictly periodic train at the mean period has the
-/// peak-to-peak excursion of [`heart_wave`] times `amp`, with zero mean.
-/// Draws period then amplitude per beat, as [`quasi_periodic`].
-fn windkessel(
-    rng: &mut Rng,
-    n: usize,
-    amp: f64,
-    period_s: f64,
-    period_cv: f64,
-    amp_cv: f64,
-) -> Vec<f64> {
-    let draw_p = |rng: &mut Rng| (period_s * (1.0 + period_cv * rng.normal())).max(0.3 * period_s);
-    let draw_a = |rng: &mut Rng| (1.0 + amp_cv * rng.normal()).max(0.0);
+/// peak-to-peak excursion of [`heart_wave`] times the mean amplitude, with
+/// zero mean. Draws period then amplitude per beat, as [`quasi_periodic`].
+fn windkessel(rng: &mut Rng, n: usize, c: &Cycles) -> Vec<f64> {
+    let (amp, period_s) = (c.amp, c.period_s);
     let t_ej = ejection_s(period_s);
     let dt = TABLE_DT_S;
     let decay = (-dt / WINDKESSEL_TAU_S).exp();
@@ -468,14 +466,14 @@ fn windkessel(
     let mut out = Vec::with_capacity(n);
     let warm = (WINDKESSEL_WARMUP_S / dt).round() as usize;
     let mut onset_s = -rng.range(0.0, period_s);
-    let (mut next_s, mut size) = (onset_s + draw_p(rng), draw_a(rng));
+    let (mut next_s, mut size) = (onset_s + c.period(rng), c.relative_amplitude(rng));
     let mut z = 0.0;
     for i in 0..warm + n {
         let t = i as f64 * dt;
         if t >= next_s {
             onset_s = next_s;
-            next_s = onset_s + draw_p(rng);
-            size = draw_a(rng);
+            next_s = onset_s + c.period(rng);
+            size = c.relative_amplitude(rng);
         }
         z = step(z, flow(t - onset_s, size));
         if i >= warm {
