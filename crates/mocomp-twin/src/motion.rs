@@ -66,6 +66,17 @@ pub enum MotionSpec {
         /// How a beat's timing varies (see [`HeartModel`]).
         #[serde(default)]
         heart_model: HeartModel,
+        /// Correlation of successive beats' periods (lag 1, in 0..1): each
+        /// beat's deviation from the mean period is this times the last
+        /// one's plus a fresh draw (first-order autoregressive, the SD kept
+        /// at `period_cv`). 0 (the default): independent beats. Resting
+        /// heart-rate variability is mostly slow: the short-term norms of
+        /// Nunan et al. (Pacing Clin Electrophysiol 33:1407, 2010; 44
+        /// studies, 21,438 adults), SDNN 50 ms and RMSSD 42 ms, give
+        /// 1 - RMSSD^2 / (2 SDNN^2) = 0.65; independent beats of the same
+        /// SD have an RMSSD of sqrt(2) SDNN, 71 ms.
+        #[serde(default)]
+        heart_period_correlation: f64,
     },
     /// A recorded trajectory.
     Recorded {
@@ -107,8 +118,13 @@ impl MotionSpec {
                 heart_period_s,
                 period_cv,
                 amplitude_cv,
+                heart_period_correlation,
                 ..
             } => {
+                let r = *heart_period_correlation;
+                if !(r.is_finite() && (0.0..1.0).contains(&r)) {
+                    return bad("heart_period_correlation", r, "in 0..1 (1 excluded)");
+                }
                 for (f, v) in [
                     ("total_amplitude_um", *total_amplitude_um),
                     ("total_amplitude_sd_um", *total_amplitude_sd_um),
@@ -243,6 +259,7 @@ impl Motion {
                 period_cv,
                 amplitude_cv,
                 heart_model,
+                heart_period_correlation,
             } => {
                 let total = rng
                     .gauss(*total_amplitude_um, *total_amplitude_sd_um)
@@ -251,26 +268,28 @@ impl Motion {
                 let breath = quasi_periodic(
                     &mut rng,
                     n,
-                    &Cycles {
-                        amp: total * (1.0 - heart_share),
-                        period_s: *breathing_period_s,
-                        period_cv: *period_cv,
-                        amp_cv: *amplitude_cv,
-                    },
+                    &mut Cycles::new(
+                        total * (1.0 - heart_share),
+                        *breathing_period_s,
+                        *period_cv,
+                        *amplitude_cv,
+                        0.0,
+                    ),
                     breath_wave,
                 );
                 // Its own stream: the heartbeat does not depend on how
                 // many breaths the table holds (its length).
                 let heart_rng = &mut Rng::derive(seed, "motion-heart");
-                let beats = Cycles {
-                    amp: total * heart_share,
-                    period_s: *heart_period_s,
-                    period_cv: *period_cv,
-                    amp_cv: *amplitude_cv,
-                };
+                let beats = &mut Cycles::new(
+                    total * heart_share,
+                    *heart_period_s,
+                    *period_cv,
+                    *amplitude_cv,
+                    *heart_period_correlation,
+                );
                 let heart = match heart_model {
-                    HeartModel::Stretched => quasi_periodic(heart_rng, n, &beats, heart_wave),
-                    HeartModel::Windkessel => windkessel(heart_rng, n, &beats),
+                    HeartModel::Stretched => quasi_periodic(heart_rng, n, beats, heart_wave),
+                    HeartModel::Windkessel => windkessel(heart_rng, n, beats),
                 };
                 Realised::Table {
                     dt_s: TABLE_DT_S,
@@ -350,19 +369,42 @@ fn heart_wave(phase: f64) -> f64 {
     0.8 * phase.sin() + 0.3 * (2.0 * phase - 0.6).sin() + 0.12 * (3.0 * phase - 1.2).sin()
 }
 
-/// The cycles of a quasi-periodic signal: mean amplitude and period, and
-/// their cycle-to-cycle coefficients of variation.
+/// The cycles of a quasi-periodic signal: mean amplitude and period, their
+/// cycle-to-cycle coefficients of variation, and the lag-1 correlation of
+/// successive periods.
 struct Cycles {
     amp: f64,
     period_s: f64,
     period_cv: f64,
     amp_cv: f64,
+    period_corr: f64,
+    /// The last period's standardised deviation (none drawn yet: `None`).
+    period_dev: Option<f64>,
 }
 
 impl Cycles {
-    /// One cycle's period (at least 0.3 of the mean).
-    fn period(&self, rng: &mut Rng) -> f64 {
-        (self.period_s * (1.0 + self.period_cv * rng.normal())).max(0.3 * self.period_s)
+    fn new(amp: f64, period_s: f64, period_cv: f64, amp_cv: f64, period_corr: f64) -> Self {
+        Self {
+            amp,
+            period_s,
+            period_cv,
+            amp_cv,
+            period_corr,
+            period_dev: None,
+        }
+    }
+    /// The next cycle's period (at least 0.3 of the mean): its standardised
+    /// deviation is first-order autoregressive (stationary, unit variance;
+    /// at correlation 0 exactly the fresh draw).
+    fn period(&mut self, rng: &mut Rng) -> f64 {
+        let e = rng.normal();
+        let r = self.period_corr;
+        let dev = match self.period_dev {
+            Some(prev) => r * prev + (1.0 - r * r).sqrt() * e,
+            None => e,
+        };
+        self.period_dev = Some(dev);
+        (self.period_s * (1.0 + self.period_cv * dev)).max(0.3 * self.period_s)
     }
     /// One cycle's amplitude (not negative).
     fn amplitude(&self, rng: &mut Rng) -> f64 {
@@ -375,7 +417,7 @@ impl Cycles {
 }
 
 /// A quasi-periodic signal: each cycle draws its period and amplitude.
-fn quasi_periodic(rng: &mut Rng, n: usize, c: &Cycles, wave: fn(f64) -> f64) -> Vec<f64> {
+fn quasi_periodic(rng: &mut Rng, n: usize, c: &mut Cycles, wave: fn(f64) -> f64) -> Vec<f64> {
     let mut out = Vec::with_capacity(n);
     let mut phase = rng.range(0.0, TAU);
     let (mut p, mut a) = (c.period(rng), c.amplitude(rng));
@@ -422,7 +464,7 @@ const WINDKESSEL_WARMUP_S: f64 = 10.0;
 /// Scaled so that a strictly periodic train at the mean period has the
 /// peak-to-peak excursion of [`heart_wave`] times the mean amplitude, with
 /// zero mean. Draws period then amplitude per beat, as [`quasi_periodic`].
-fn windkessel(rng: &mut Rng, n: usize, c: &Cycles) -> Vec<f64> {
+fn windkessel(rng: &mut Rng, n: usize, c: &mut Cycles) -> Vec<f64> {
     let (amp, period_s) = (c.amp, c.period_s);
     let t_ej = ejection_s(period_s);
     let dt = TABLE_DT_S;
@@ -516,6 +558,7 @@ mod tests {
             period_cv: 0.05,
             amplitude_cv: 0.05,
             heart_model: HeartModel::Stretched,
+            heart_period_correlation: 0.0,
         };
         let a = Motion::new(&spec, 4, 30.0).unwrap();
         let b = Motion::new(&spec, 4, 30.0).unwrap();
@@ -535,6 +578,11 @@ mod tests {
 
     /// Heart only, 1 s mean period, period varying by `cv` per beat.
     fn heart(model: HeartModel, cv: f64) -> MotionSpec {
+        correlated_heart(model, cv, 0.0)
+    }
+
+    /// As [`heart`], successive periods correlated by `corr`.
+    fn correlated_heart(model: HeartModel, cv: f64, corr: f64) -> MotionSpec {
         MotionSpec::Physiological {
             total_amplitude_um: 60.0,
             total_amplitude_sd_um: 0.0,
@@ -544,7 +592,43 @@ mod tests {
             period_cv: cv,
             amplitude_cv: 0.0,
             heart_model: model,
+            heart_period_correlation: corr,
         }
+    }
+
+    /// Correlated periods keep their SD and shrink their successive
+    /// differences as a first-order autoregression does: RMSSD / SD =
+    /// sqrt(2 (1 - r)), 0.84 at r = 0.65 (Nunan et al. 2010's norms, 42 /
+    /// 50 ms) against sqrt(2) for independent beats.
+    #[test]
+    fn correlated_beats_keep_their_spread_and_change_less_from_beat_to_beat() {
+        let ratio = |corr: f64| {
+            let m = Motion::new(
+                &correlated_heart(HeartModel::Windkessel, 0.05, corr),
+                7,
+                600.0,
+            )
+            .unwrap();
+            let (_, p) = rises_and_periods(&m, 600.0);
+            assert!(p.len() > 500, "{} beats", p.len());
+            let d: Vec<f64> = p.windows(2).map(|w| w[1] - w[0]).collect();
+            let rmssd = (d.iter().map(|x| x * x).sum::<f64>() / d.len() as f64).sqrt();
+            (sd(&p), rmssd / sd(&p))
+        };
+        let (sd0, r0) = ratio(0.0);
+        let (sd1, r1) = ratio(0.65);
+        assert!(
+            (sd0 - 0.05).abs() < 0.008 && (sd1 - 0.05).abs() < 0.012,
+            "SD {sd0} {sd1}"
+        );
+        assert!(
+            (r0 - 2f64.sqrt()).abs() < 0.12,
+            "independent: RMSSD/SD {r0}"
+        );
+        assert!((r1 - 0.837).abs() < 0.12, "correlated: RMSSD/SD {r1}");
+        let bad = correlated_heart(HeartModel::Stretched, 0.05, 1.0);
+        let e = bad.validate().unwrap_err().to_string();
+        assert!(e.contains("heart_period_correlation"), "{e}");
     }
 
     /// Each beat's rise (foot to peak) and its period, s, from 1 ms samples.
