@@ -345,11 +345,74 @@ fn num(name: &str, v: f64, lo: f64, hi: f64) -> Result<(), ExperimentError> {
     }
 }
 
+/// Most presets a chain of `extends` may pass through.
+const EXTENDS_MAX: usize = 8;
+
+/// `over`'s keys laid over `base`: tables merge key by key, anything else
+/// replaces. A table whose `kind` differs from the base's replaces it
+/// whole (another controller's or motion's keys would not belong).
+fn overlay(base: &mut toml::Table, over: toml::Table) {
+    for (k, v) in over {
+        match (base.get_mut(&k), v) {
+            (Some(toml::Value::Table(b)), toml::Value::Table(o))
+                if o.get("kind").is_none_or(|kind| b.get("kind") == Some(kind)) =>
+            {
+                overlay(b, o)
+            }
+            (_, v) => {
+                base.insert(k, v);
+            }
+        }
+    }
+}
+
+/// The document with its `extends` chain resolved: each named preset
+/// under the keys of the document that extends it.
+fn resolve_extends(mut table: toml::Table) -> Result<toml::Table, ExperimentError> {
+    let mut chain: Vec<String> = Vec::new();
+    while let Some(base) = table.remove("extends") {
+        let name = match base {
+            toml::Value::String(s) => s,
+            other => {
+                return Err(err(format!(
+                    "extends must be a preset name (a string), got {other}"
+                )))
+            }
+        };
+        if chain.contains(&name) || chain.len() >= EXTENDS_MAX {
+            chain.push(name);
+            return Err(err(format!(
+                "extends: a cycle or a chain of more than {EXTENDS_MAX} presets ({})",
+                chain.join(" -> ")
+            )));
+        }
+        let mut merged: toml::Table = crate::presets::preset_text(&name)?
+            .parse()
+            .map_err(|e| err(format!("preset {name}: {e}")))?;
+        overlay(&mut merged, table);
+        chain.push(name);
+        table = merged;
+    }
+    Ok(table)
+}
+
 impl ExperimentConfig {
-    /// Parses and validates a TOML document.
+    /// Parses and validates a TOML document. A top-level `extends =
+    /// "<preset>"` starts from that preset: the document's keys replace
+    /// the preset's, tables merge key by key (a table with another `kind`
+    /// replaces the preset's whole), so a variant states only what it
+    /// changes.
     pub fn from_toml(text: &str) -> Result<Self, ExperimentError> {
-        let cfg: ExperimentConfig =
-            toml::from_str(text).map_err(|e| err(format!("malformed config: {e}")))?;
+        let malformed = |e: &dyn std::fmt::Display| err(format!("malformed config: {e}"));
+        let table: toml::Table = text.parse().map_err(|e| malformed(&e))?;
+        let cfg: ExperimentConfig = if table.contains_key("extends") {
+            toml::Value::Table(resolve_extends(table)?)
+                .try_into()
+                .map_err(|e| malformed(&e))?
+        } else {
+            // Parsed from the text, so that errors point at the line.
+            toml::from_str(text).map_err(|e| malformed(&e))?
+        };
         cfg.validate()?;
         Ok(cfg)
     }
@@ -459,6 +522,60 @@ start_height_um = [100.0, 300.0]
         assert_eq!(c.segmenter, SegmenterConfig::Classical);
         let back = ExperimentConfig::from_toml(&c.to_toml()).unwrap();
         assert_eq!(back, c);
+    }
+
+    /// A variant states only what it changes: keys replace the preset's,
+    /// tables merge, a table of another `kind` replaces the preset's whole.
+    #[test]
+    fn a_config_extends_a_preset() {
+        let base = crate::presets::preset("physio-seated").unwrap();
+        let c = ExperimentConfig::from_toml(
+            "name = \"v\"\nextends = \"physio-seated\"\nseed = 7\n\
+             [motion]\nheart_model = \"windkessel\"\n\
+             [controller]\nkind = \"predictive\"\n",
+        )
+        .unwrap();
+        assert_eq!((c.name.as_str(), c.seed), ("v", 7));
+        assert_eq!(c.description, base.description);
+        assert_eq!(
+            (c.duration_s, &c.task, &c.segmenter),
+            (base.duration_s, &base.task, &base.segmenter)
+        );
+        match (&c.motion, &base.motion) {
+            (
+                MotionSpec::Physiological {
+                    heart_model,
+                    total_amplitude_um,
+                    ..
+                },
+                MotionSpec::Physiological {
+                    total_amplitude_um: a0,
+                    ..
+                },
+            ) => {
+                assert_eq!(*heart_model, mocomp_twin::HeartModel::Windkessel);
+                assert_eq!(total_amplitude_um, a0);
+            }
+            m => panic!("motion {m:?}"),
+        }
+        // The paper controller's keys went with its table.
+        assert_eq!(c.controller, ControllerConfig::Predictive(Box::default()));
+        // The built-in variants are the presets they extend plus their lines.
+        let wk = crate::presets::preset("physio-supine-windkessel").unwrap();
+        let su = crate::presets::preset("physio-supine").unwrap();
+        assert_eq!((&wk.task, &wk.controller), (&su.task, &su.controller));
+        assert_ne!(wk.motion, su.motion);
+        for (bad, names) in [
+            ("extends = \"nope\"\n", "nope"),
+            ("extends = 3\n", "extends"),
+            (
+                "extends = \"physio-seated\"\n[motion]\nwobble = 1\n",
+                "wobble",
+            ),
+        ] {
+            let e = ExperimentConfig::from_toml(bad).unwrap_err().to_string();
+            assert!(e.contains(names), "{bad}: {e}");
+        }
     }
 
     #[test]

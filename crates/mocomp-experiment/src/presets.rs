@@ -34,14 +34,18 @@ pub const PRESETS: &[(&str, &str)] = &[
     ),
 ];
 
-/// The parsed preset `name`.
-pub fn preset(name: &str) -> Result<ExperimentConfig, ExperimentError> {
-    let text = PRESETS
+/// The TOML text of preset `name`.
+pub fn preset_text(name: &str) -> Result<&'static str, ExperimentError> {
+    PRESETS
         .iter()
         .find(|(n, _)| *n == name)
         .map(|(_, t)| *t)
-        .ok_or_else(|| ExperimentError::UnknownPreset(name.to_string()))?;
-    ExperimentConfig::from_toml(text)
+        .ok_or_else(|| ExperimentError::UnknownPreset(name.to_string()))
+}
+
+/// The parsed preset `name`.
+pub fn preset(name: &str) -> Result<ExperimentConfig, ExperimentError> {
+    ExperimentConfig::from_toml(preset_text(name)?)
 }
 
 #[cfg(test)]
