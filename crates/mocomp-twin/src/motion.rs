@@ -268,25 +268,27 @@ impl Motion {
                 let breath = quasi_periodic(
                     &mut rng,
                     n,
-                    &mut Cycles::new(
-                        total * (1.0 - heart_share),
-                        *breathing_period_s,
-                        *period_cv,
-                        *amplitude_cv,
-                        0.0,
-                    ),
+                    &mut Cycles {
+                        amp: total * (1.0 - heart_share),
+                        period_s: *breathing_period_s,
+                        period_cv: *period_cv,
+                        amp_cv: *amplitude_cv,
+                        period_corr: 0.0,
+                        period_dev: None,
+                    },
                     breath_wave,
                 );
                 // Its own stream: the heartbeat does not depend on how
                 // many breaths the table holds (its length).
                 let heart_rng = &mut Rng::derive(seed, "motion-heart");
-                let beats = &mut Cycles::new(
-                    total * heart_share,
-                    *heart_period_s,
-                    *period_cv,
-                    *amplitude_cv,
-                    *heart_period_correlation,
-                );
+                let beats = &mut Cycles {
+                    amp: total * heart_share,
+                    period_s: *heart_period_s,
+                    period_cv: *period_cv,
+                    amp_cv: *amplitude_cv,
+                    period_corr: *heart_period_correlation,
+                    period_dev: None,
+                };
                 let heart = match heart_model {
                     HeartModel::Stretched => quasi_periodic(heart_rng, n, beats, heart_wave),
                     HeartModel::Windkessel => windkessel(heart_rng, n, beats),
@@ -383,16 +385,6 @@ struct Cycles {
 }
 
 impl Cycles {
-    fn new(amp: f64, period_s: f64, period_cv: f64, amp_cv: f64, period_corr: f64) -> Self {
-        Self {
-            amp,
-            period_s,
-            period_cv,
-            amp_cv,
-            period_corr,
-            period_dev: None,
-        }
-    }
     /// The next cycle's period (at least 0.3 of the mean): its standardised
     /// deviation is first-order autoregressive (stationary, unit variance;
     /// at correlation 0 exactly the fresh draw).
