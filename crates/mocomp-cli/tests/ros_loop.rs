@@ -99,24 +99,29 @@ kind = "classical"
 /// have between them).
 const TWIN_NODE_SERVO_S: f64 = 0.005;
 
+/// B-scans stream by default (`pipeline.stream_bscans`): the node measures
+/// each B-scan as it arrives and the predictive controller fuses its sample
+/// before the B5-scan is complete; its recording replays to the same
+/// commands.
 #[test]
 fn twin_node_and_node_close_the_loop_over_a_real_master() {
-    close_the_loop("ros_loop", "");
+    close_the_loop("ros_loop", "", true);
 }
 
-/// The same loop with B-scans streamed (`pipeline.stream_bscans`): the node
-/// measures each B-scan as it arrives and the predictive controller fuses
-/// its sample before the B5-scan is complete; its recording replays to the
-/// same commands.
+/// The same loop measuring whole B5-scans only (`stream_bscans = false`).
 #[test]
-fn the_node_streams_b_scans_when_asked() {
-    close_the_loop("ros_loop_stream", "[pipeline]\nstream_bscans = true\n");
+fn the_node_measures_whole_b5_scans_when_asked() {
+    close_the_loop(
+        "ros_loop_whole",
+        "[pipeline]\nstream_bscans = false\n",
+        false,
+    );
 }
 
 /// Runs `twin-node` and `node` on `CONFIG` plus `extra` (TOML appended),
 /// checks the loop over ROS against the same run in process, and replays
-/// the node's recording.
-fn close_the_loop(name: &str, extra: &str) {
+/// the node's recording; `streams`: whether B-scans should stream.
+fn close_the_loop(name: &str, extra: &str, streams: bool) {
     let _g = SERIAL.lock().unwrap_or_else(|p| p.into_inner());
     let Some(m) = master() else { return };
     let uri = m.uri.clone();
@@ -278,8 +283,13 @@ fn close_the_loop(name: &str, extra: &str) {
         max_ros <= 2.0 * max_in,
         "max {max_ros} vs {max_in} in process"
     );
+    // Twice the in-process RMS plus 0.5 um: the loop over ROS has a floor
+    // of ~0.6 um RMS here (transport jitter, its own engagement instant),
+    // while the in-process loop has improved to ~0.33 um since this check
+    // was written; a plain ratio of 2 failed in 3 of 7 runs in session 17,
+    // with whole B5-scans as with streamed B-scans (ratios 1.74-2.12).
     assert!(
-        rms_ros <= 2.0 * rms_in,
+        rms_ros <= 2.0 * rms_in + 0.5,
         "RMS {rms_ros} vs {rms_in} in process"
     );
     // The node's recording replays offline to the same commands.
@@ -298,7 +308,7 @@ fn close_the_loop(name: &str, extra: &str) {
     assert_eq!(r["complete"].as_bool(), Some(true), "{r}");
     let streamed = r["report"]["bscans_reused"].as_u64().unwrap();
     let log = std::fs::read_to_string(d.join("node.log")).unwrap();
-    if extra.is_empty() {
+    if !streams {
         assert_eq!(streamed, 0, "{r}");
     } else {
         // About five per B5-scan.
@@ -444,7 +454,10 @@ fn bad_input_never_crashes_the_node_or_moves_the_robot() {
         "wrong image size",
         "bad image",
         "B5-scan with a missing B-scan",
-        "stale B5-scan",
+        // B-scans stream by default (the predictive controller, the
+        // classical segmenter): a stale B5-scan is caught at its first
+        // B-scan.
+        "stale B-scan",
     ] {
         assert!(
             p[reason].as_u64().unwrap_or(0) >= 1,

@@ -87,8 +87,10 @@ fn main() {
     if let Some(v) = std::env::var("RATE").ok().and_then(|s| s.parse().ok()) {
         p.plan_scenario_rate = v;
     }
-    // `STREAM=1`: B-scans stream through the pipeline.
-    cfg.pipeline.stream_bscans |= std::env::var("STREAM").is_ok_and(|v| v == "1");
+    // `STREAM=0`: whole B5-scans only (B-scans stream by default).
+    if std::env::var("STREAM").is_ok_and(|v| v == "0") {
+        cfg.pipeline.stream_bscans = false;
+    }
     cfg.controller = mocomp_experiment::ControllerConfig::Predictive(Box::new(p));
     let est = mocomp_control::RetinaEstimator::new(p.estimator).expect("estimator");
     run_observed(&cfg, &BuiltinSegmenters, &mut Print { est }, &mut |_| {}).expect("run");

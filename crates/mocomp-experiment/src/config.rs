@@ -287,7 +287,7 @@ pub enum UnetMode {
 }
 
 /// The processing pipeline.
-#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct PipelineConfig {
     /// Segment and register each B-scan as soon as it is acquired, and
@@ -299,12 +299,22 @@ pub struct PipelineConfig {
     /// compares whole scans and runs as before), and a segmenter that works
     /// per B-scan (classical, oracle; the UNet places its band crop from
     /// the whole B5-scan, so with it scans are processed whole). The twin
-    /// runner and the ROS node stream. Off by default: it helps the
-    /// fault-free presets (physio-supine max 18.8 -> 11.9 um) but loses a
-    /// little in the fault campaign (seeds 1-40: 242 successes of 280
-    /// against 245, 4 into the vitreous against 2; docs/control.md,
-    /// "Faults").
+    /// runner and the ROS node stream. On by default since session 17: it
+    /// helps physiological motion (physio-supine max 18.8 -> 11.9 um, the
+    /// windkessel presets 107 -> 84 um seated and 28 -> 19 supine), and
+    /// the fault campaign's outcomes are the same within their noise
+    /// (seeds 1-60: 363 successes of 420 against 365 with whole scans, 6
+    /// into the vitreous against 4, 0 RPE violations either way);
+    /// docs/control.md, "Where the targets stand (session 17)".
     pub stream_bscans: bool,
+}
+
+impl Default for PipelineConfig {
+    fn default() -> Self {
+        Self {
+            stream_bscans: true,
+        }
+    }
 }
 
 /// Output sampling.

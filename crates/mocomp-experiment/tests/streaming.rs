@@ -118,8 +118,7 @@ fn the_predictive_controller_gets_bscans_early_and_deterministically() {
     let mut cfg = presets::preset("physio-seated").unwrap();
     cfg.duration_s = 6.0;
     cfg.controller = ControllerConfig::Predictive(Default::default());
-    assert!(!cfg.pipeline.stream_bscans, "off by default");
-    cfg.pipeline.stream_bscans = true;
+    assert!(cfg.pipeline.stream_bscans, "on by default");
     let mut obs = Early::default();
     let a = run_observed(&cfg, &BuiltinSegmenters, &mut obs, &mut |_| {}).unwrap();
     let b = run(&cfg, &mut |_| {}).unwrap();
