@@ -370,14 +370,32 @@ fn now_s() -> f64 {
         .as_secs_f64()
 }
 
+/// B-scans stream by default (the predictive controller, the classical
+/// segmenter): a stale B5-scan is caught at its first B-scan.
 #[test]
 fn bad_input_never_crashes_the_node_or_moves_the_robot() {
+    bad_input("ros_bad_input", "", "stale B-scan");
+}
+
+/// The same with whole B5-scans: a stale one is caught when complete.
+#[test]
+fn bad_input_never_crashes_the_whole_scan_node() {
+    bad_input(
+        "ros_bad_input_whole",
+        "[pipeline]\nstream_bscans = false\n",
+        "stale B5-scan",
+    );
+}
+
+/// Feeds the node bad images on `CONFIG` plus `extra`; `stale`: the
+/// problem a stale B5-scan is logged as.
+fn bad_input(name: &str, extra: &str, stale: &str) {
     let _g = SERIAL.lock().unwrap_or_else(|p| p.into_inner());
     let Some(m) = master() else { return };
     let uri = m.uri.clone();
-    let d = tmp("ros_bad_input");
+    let d = tmp(name);
     let cfg = d.join("loop.toml");
-    std::fs::write(&cfg, CONFIG).unwrap();
+    std::fs::write(&cfg, format!("{CONFIG}\n{extra}")).unwrap();
     let stats = d.join("node.json");
     let mut node = spawn(
         &[
@@ -454,10 +472,7 @@ fn bad_input_never_crashes_the_node_or_moves_the_robot() {
         "wrong image size",
         "bad image",
         "B5-scan with a missing B-scan",
-        // B-scans stream by default (the predictive controller, the
-        // classical segmenter): a stale B5-scan is caught at its first
-        // B-scan.
-        "stale B-scan",
+        stale,
     ] {
         assert!(
             p[reason].as_u64().unwrap_or(0) >= 1,
