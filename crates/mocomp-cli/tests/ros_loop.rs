@@ -105,28 +105,32 @@ const TWIN_NODE_SERVO_S: f64 = 0.005;
 /// commands.
 #[test]
 fn twin_node_and_node_close_the_loop_over_a_real_master() {
-    close_the_loop("ros_loop", "", true);
+    close_the_loop("ros_loop", true);
 }
 
 /// The same loop measuring whole B5-scans only (`stream_bscans = false`).
 #[test]
 fn the_node_measures_whole_b5_scans_when_asked() {
-    close_the_loop(
-        "ros_loop_whole",
-        "[pipeline]\nstream_bscans = false\n",
-        false,
-    );
+    close_the_loop("ros_loop_whole", false);
 }
 
-/// Runs `twin-node` and `node` on `CONFIG` plus `extra` (TOML appended),
-/// checks the loop over ROS against the same run in process, and replays
-/// the node's recording; `streams`: whether B-scans should stream.
-fn close_the_loop(name: &str, extra: &str, streams: bool) {
+/// `CONFIG` with B-scans streamed (the default) or whole B5-scans only.
+fn config(streams: bool) -> String {
+    if streams {
+        CONFIG.to_string()
+    } else {
+        format!("{CONFIG}\n[pipeline]\nstream_bscans = false\n")
+    }
+}
+
+/// Runs `twin-node` and `node` on [`config`], checks the loop over ROS
+/// against the same run in process, and replays the node's recording.
+fn close_the_loop(name: &str, streams: bool) {
     let _g = SERIAL.lock().unwrap_or_else(|p| p.into_inner());
     let Some(m) = master() else { return };
     let uri = m.uri.clone();
     let d = tmp(name);
-    let config = format!("{CONFIG}\n{extra}");
+    let config = config(streams);
     let cfg = d.join("loop.toml");
     std::fs::write(&cfg, &config).unwrap();
     let cfg_s = cfg.to_str().unwrap();
@@ -374,28 +378,23 @@ fn now_s() -> f64 {
 /// segmenter): a stale B5-scan is caught at its first B-scan.
 #[test]
 fn bad_input_never_crashes_the_node_or_moves_the_robot() {
-    bad_input("ros_bad_input", "", "stale B-scan");
+    bad_input("ros_bad_input", true);
 }
 
 /// The same with whole B5-scans: a stale one is caught when complete.
 #[test]
 fn bad_input_never_crashes_the_whole_scan_node() {
-    bad_input(
-        "ros_bad_input_whole",
-        "[pipeline]\nstream_bscans = false\n",
-        "stale B5-scan",
-    );
+    bad_input("ros_bad_input_whole", false);
 }
 
-/// Feeds the node bad images on `CONFIG` plus `extra`; `stale`: the
-/// problem a stale B5-scan is logged as.
-fn bad_input(name: &str, extra: &str, stale: &str) {
+/// Feeds the node bad images on [`config`].
+fn bad_input(name: &str, streams: bool) {
     let _g = SERIAL.lock().unwrap_or_else(|p| p.into_inner());
     let Some(m) = master() else { return };
     let uri = m.uri.clone();
     let d = tmp(name);
     let cfg = d.join("loop.toml");
-    std::fs::write(&cfg, format!("{CONFIG}\n{extra}")).unwrap();
+    std::fs::write(&cfg, config(streams)).unwrap();
     let stats = d.join("node.json");
     let mut node = spawn(
         &[
@@ -472,7 +471,11 @@ fn bad_input(name: &str, extra: &str, stale: &str) {
         "wrong image size",
         "bad image",
         "B5-scan with a missing B-scan",
-        stale,
+        if streams {
+            "stale B-scan"
+        } else {
+            "stale B5-scan"
+        },
     ] {
         assert!(
             p[reason].as_u64().unwrap_or(0) >= 1,
