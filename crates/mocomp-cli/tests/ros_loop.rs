@@ -86,7 +86,7 @@ kind = "predictive"
 # controller's own checks (docs/control.md, section 3): over ROS the
 # node's scan timing differs from the in-process run's, and a turning
 # point declined in one run but not the other engages 2.5 s apart on this
-# 5 s sinusoid (or at the 6 s limit, mid-stroke). This test compares the
+# 5 s sinusoid (or after the 6 s limit, mid-stroke). This test compares the
 # transport and the supervisor, not the engagement policy.
 engage_quiet_s = 0.0
 engage_settled_scans = 0

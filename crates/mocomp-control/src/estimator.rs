@@ -69,6 +69,14 @@ pub struct EstimatorParams {
     pub pulse_rate_psd: f64,
     /// Pulse model: white phase-noise PSD, rad^2/s.
     pub pulse_phase_psd: f64,
+    /// Pulse model: coefficient of variation of each beat's rate, added to
+    /// the rate's variance once per beat, as the phase passes the learnt
+    /// waveform's foot (the beat's onset: a renewal process, where a beat's
+    /// period is drawn when it starts). 0: off (the rate only random-walks).
+    pub pulse_beat_rate_cv: f64,
+    /// Pulse model: coefficient of variation of each beat's size, added to
+    /// the amplitude's variance at the same moment. 0: off.
+    pub pulse_beat_amplitude_cv: f64,
     /// Pulse model: random-walk PSD of the pulse amplitude, um^2/s
     /// (beat-to-beat stroke changes: the twin's 10 % of ~57 um per beat
     /// is ~30 um^2/s).
@@ -120,8 +128,10 @@ impl Default for EstimatorParams {
             }),
             series_harmonic_psd: 30.0,
             series_offset_psd: 2000.0,
-            pulse_rate_psd: 0.3,
+            pulse_rate_psd: 0.03,
             pulse_phase_psd: 1e-4,
+            pulse_beat_rate_cv: 0.05,
+            pulse_beat_amplitude_cv: 0.0,
             // Session 9: one amplitude scales the whole waveform (until
             // then each harmonic had its own absolute random walk at
             // 1 um^2/s, and a stronger beat had to be learnt in five
@@ -171,6 +181,18 @@ impl EstimatorParams {
         )?;
         check("estimator.pulse_rate_psd", self.pulse_rate_psd, 0.0, 1e4)?;
         check("estimator.pulse_phase_psd", self.pulse_phase_psd, 0.0, 1e4)?;
+        check(
+            "estimator.pulse_beat_rate_cv",
+            self.pulse_beat_rate_cv,
+            0.0,
+            0.5,
+        )?;
+        check(
+            "estimator.pulse_beat_amplitude_cv",
+            self.pulse_beat_amplitude_cv,
+            0.0,
+            1.0,
+        )?;
         check(
             "estimator.pulse_amplitude_psd",
             self.pulse_amplitude_psd,
@@ -732,6 +754,34 @@ impl RetinaEstimator {
         self.pulse_age = 0;
     }
 
+    /// Whether the pulse phase went from `phi0` to `x`'s (not yet wrapped)
+    /// past the foot of the learnt waveform (its minimum: a beat's onset).
+    fn passes_foot(x: &[f64; N], phi0: f64) -> bool {
+        let tau = std::f64::consts::TAU;
+        if !(phi0.is_finite() && x[2].is_finite()) || x[2] <= phi0 {
+            return false;
+        }
+        // The foot, on a 64-point grid (per sample and only for the pulse
+        // model: ~10 us per B5-scan).
+        let mut foot = 0.0;
+        let mut lo = f64::INFINITY;
+        let mut y = *x;
+        for k in 0..64 {
+            y[2] = tau * k as f64 / 64.0;
+            let v = Model::pulse_wave(&y).0 / x[4].abs().max(1e-9);
+            if v < lo {
+                lo = v;
+                foot = y[2];
+            }
+        }
+        let start = phi0.rem_euclid(tau);
+        let mut f = foot;
+        if f <= start {
+            f += tau;
+        }
+        f <= start + (x[2] - phi0)
+    }
+
     /// Whether a pulse state still describes a beat (finite, rate in range).
     fn pulse_sane(x: &[f64; N]) -> bool {
         let (lo, hi) = PULSE_PERIOD_RANGE_S;
@@ -764,7 +814,13 @@ impl RetinaEstimator {
                 continue;
             }
             let m = &self.models[i];
+            let phi0 = kf.x[2];
             kf.predict(m, dt);
+            let (cv_w, cv_a) = (self.p.pulse_beat_rate_cv, self.p.pulse_beat_amplitude_cv);
+            if i == PULSE && cv_w + cv_a > 0.0 && Self::passes_foot(&kf.x, phi0) {
+                kf.p[3][3] += (cv_w * kf.x[3]).powi(2);
+                kf.p[4][4] += (cv_a * kf.x[4]).powi(2);
+            }
             let nu = z - m.meas(&kf.x, b);
             if self.score[i] < best_score {
                 best_score = self.score[i];
@@ -1221,9 +1277,22 @@ mod tests {
     /// predicted change over the next 0.1 s, the RMS change itself (the
     /// error of holding), and the share of scans the pulse model predicted.
     fn pulse_run(wave: &dyn Fn(f64) -> f64, t_end: f64, rng: &mut Rng) -> (f64, f64, f64) {
-        let mut est = RetinaEstimator::new(EstimatorParams::default()).unwrap();
+        let r = pulse_run_with(EstimatorParams::default(), wave, t_end, rng);
+        (r.0, r.1, r.2)
+    }
+
+    /// [`pulse_run`] with parameters `p`; also returns the worst error of
+    /// the predicted change.
+    fn pulse_run_with(
+        p: EstimatorParams,
+        wave: &dyn Fn(f64) -> f64,
+        t_end: f64,
+        rng: &mut Rng,
+    ) -> (f64, f64, f64, f64) {
+        let mut est = RetinaEstimator::new(p).unwrap();
         let offsets = [0.0, 2.0, -1.5, 3.0, 0.5];
         let (mut t0, mut e2, mut h2, mut n, mut pulse) = (0.0, 0.0, 0.0, 0.0, 0.0);
+        let mut worst: f64 = 0.0;
         let mut k = 0;
         while t0 < t_end {
             est.update(&obs(t0, wave, &offsets, rng));
@@ -1231,7 +1300,9 @@ mod tests {
             if k > 90 {
                 let now = est.predict(tn).unwrap().0;
                 let fut = est.predict(tn + 0.1).unwrap().0;
-                e2 += ((fut - now) - (wave(tn + 0.1) - wave(tn))).powi(2);
+                let e = (fut - now) - (wave(tn + 0.1) - wave(tn));
+                e2 += e * e;
+                worst = worst.max(e.abs());
                 h2 += (wave(tn + 0.1) - wave(tn)).powi(2);
                 n += 1.0;
                 if est.model_in_use() == PULSE {
@@ -1242,7 +1313,7 @@ mod tests {
             // Irregular B5 periods: 0.10-0.13 s.
             t0 += 0.1 + 0.03 * rng.range(0.0, 1.0);
         }
-        ((e2 / n).sqrt(), (h2 / n).sqrt(), pulse / n)
+        ((e2 / n).sqrt(), (h2 / n).sqrt(), pulse / n, worst)
     }
 
     /// A cardiac pulse (three harmonics, 81 um, 1 Hz: the twin's seated
@@ -1284,7 +1355,8 @@ mod tests {
     /// A pulse whose period changes from beat to beat (5 % SD, as heart
     /// rate variability) is tracked by the phase-tracking pulse model: it
     /// is the model in use most of the time, and the change over the next
-    /// 0.1 s is predicted within 6 um RMS (measured: 2.2 um; holding the
+    /// 0.1 s is predicted within 6 um RMS (measured: 2.97 um, 2.90 with
+    /// the rate's random walk alone as until session 18; holding the
     /// estimate instead: 28.6 um).
     #[test]
     fn tracks_a_pulse_whose_rate_varies_from_beat_to_beat() {
@@ -1300,6 +1372,57 @@ mod tests {
         assert!(
             e < 6.0,
             "0.1 s-ahead change error {e:.2} um RMS (holding: {h:.2})"
+        );
+    }
+
+    /// A beat's period is set when the beat starts (a renewal process), so
+    /// the pulse model's rate takes its beat-to-beat variance at each foot
+    /// of the learnt waveform (`pulse_beat_rate_cv`), on top of a weak
+    /// random walk; until session 18 the rate only random-walked, ten times
+    /// stronger. On six pulses whose period changes by 5 % from beat to
+    /// beat the worst error of the change predicted 0.1 s ahead is smaller
+    /// on each (measured 15.7 / 8.3 / 17.6 / 15.3 / 15.1 / 22.7 um against
+    /// 17.5 / 9.3 / 18.9 / 15.7 / 16.0 / 24.3), the RMS no worse; the weak
+    /// walk without the per-beat variance falls behind the beats (RMS
+    /// 1.4-2.1x).
+    #[test]
+    fn a_beat_takes_its_new_rate_at_its_foot() {
+        let walk = EstimatorParams {
+            pulse_rate_psd: 0.3,
+            pulse_beat_rate_cv: 0.0,
+            ..EstimatorParams::default()
+        };
+        let weak_walk_only = EstimatorParams {
+            pulse_beat_rate_cv: 0.0,
+            ..EstimatorParams::default()
+        };
+        let (mut rms_renewal, mut rms_walk) = (0.0, 0.0);
+        for seed in 11..17 {
+            let wave = jittered_pulse(&mut Rng::new(seed), 0.05, 60.0);
+            let run = |p| pulse_run_with(p, &wave, 38.0, &mut Rng::new(100 + seed));
+            let renewal = run(EstimatorParams::default());
+            let old = run(walk);
+            let weak = run(weak_walk_only);
+            assert!(
+                renewal.3 < old.3,
+                "seed {seed}: worst error {:.1} um with the per-beat rate, {:.1} without",
+                renewal.3,
+                old.3
+            );
+            assert!(
+                weak.0 > 1.3 * renewal.0,
+                "seed {seed}: weak walk alone {:.2} um RMS, renewal {:.2}",
+                weak.0,
+                renewal.0
+            );
+            rms_renewal += renewal.0;
+            rms_walk += old.0;
+        }
+        assert!(
+            rms_renewal <= 1.02 * rms_walk,
+            "mean RMS {:.2} against {:.2} um",
+            rms_renewal / 6.0,
+            rms_walk / 6.0
         );
     }
 
@@ -1594,5 +1717,24 @@ mod tests {
         };
         let e = RetinaEstimator::new(p).err().unwrap().to_string();
         assert!(e.contains("meas_sd_um"), "{e}");
+        for (p, name) in [
+            (
+                EstimatorParams {
+                    pulse_beat_rate_cv: f64::NAN,
+                    ..Default::default()
+                },
+                "pulse_beat_rate_cv",
+            ),
+            (
+                EstimatorParams {
+                    pulse_beat_amplitude_cv: -0.1,
+                    ..Default::default()
+                },
+                "pulse_beat_amplitude_cv",
+            ),
+        ] {
+            let e = RetinaEstimator::new(p).err().unwrap().to_string();
+            assert!(e.contains(name), "{e}");
+        }
     }
 }

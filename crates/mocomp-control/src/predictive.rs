@@ -135,7 +135,7 @@ impl Default for PredictiveParams {
             engage_quiet_s: 0.15,
             engage_settled_scans: 5,
             plan_scenario_scale: 0.6,
-            plan_scenario_rate: 0.2,
+            plan_scenario_rate: 0.5,
             plan_shared_s: 0.1,
         }
     }

@@ -104,7 +104,8 @@ pub enum Engage {
     /// told whether the scan-to-scan median-ILM change just reversed sign:
     /// the paper's controller engages at that measured reversal, the
     /// predictive one where its own prediction says the retina stays slow
-    /// (docs/control.md). At most 6 s after warm-up.
+    /// (docs/control.md). After 6 s without one every scan counts as a
+    /// turning point, and after 8 s compensation engages regardless.
     #[default]
     AtTurningPoint,
     /// As soon as the warm-up ends.

@@ -227,9 +227,15 @@ fn with_feedforward(v: TipVelocity, enabled: bool, c: &dyn Controller, t: f64) -
     }
 }
 
-/// Longest wait for a turning point after the warm-up before
-/// compensation engages anyway.
+/// Longest wait for a turning point after the warm-up; after it the
+/// controller may engage without one (where it judges the motion slow) ...
 const ENGAGE_MAX_S: f64 = 6.0;
+/// ... and after this much longer compensation engages anyway. Until
+/// session 18 it engaged at `ENGAGE_MAX_S` whatever the retina did: 6 of
+/// 20 physio-seated seeds timed out, and seed 6 engaged at the start of a
+/// systolic stroke (max error 54 um within 0.15 s, the still robot
+/// accelerating at its limit).
+const ENGAGE_GRACE_S: f64 = 2.0;
 
 /// The warm-up and engagement rule of `cfg`'s task.
 fn warmup_of(cfg: &ExperimentConfig) -> (f64, Engage) {
@@ -247,7 +253,7 @@ pub fn max_warmup_s(cfg: &ExperimentConfig) -> f64 {
     let (warmup_s, engage) = warmup_of(cfg);
     warmup_s
         + if warmup_s > 0.0 && engage == Engage::AtTurningPoint {
-            ENGAGE_MAX_S
+            ENGAGE_MAX_S + ENGAGE_GRACE_S
         } else {
             0.0
         }
@@ -308,7 +314,7 @@ impl CommandLoop {
             prev_fired: 0,
             warmup_s,
             engage,
-            engage_max_s: max_warmup_s(cfg) - warmup_s,
+            engage_max_s: (max_warmup_s(cfg) - warmup_s - ENGAGE_GRACE_S).max(0.0),
             engage_prev_ilm: None,
             engage_prev_t_s: f64::NEG_INFINITY,
             engage_last_delta: 0.0,
@@ -330,7 +336,12 @@ impl CommandLoop {
     }
     /// Longest warm-up including the wait for a turning point (s).
     pub fn max_warmup_s(&self) -> f64 {
-        self.warmup_s + self.engage_max_s
+        self.warmup_s
+            + if self.engage == Engage::AtTurningPoint && self.engage_max_s > 0.0 {
+                self.engage_max_s + ENGAGE_GRACE_S
+            } else {
+                0.0
+            }
     }
     /// When the injection started (NaN before).
     pub fn inject_start_s(&self) -> f64 {
@@ -356,7 +367,7 @@ impl CommandLoop {
     pub fn engage_due(&self, t: f64) -> bool {
         let due = match self.engage {
             Engage::Immediately => true,
-            Engage::AtTurningPoint => self.engage_now || t >= self.warmup_s + self.engage_max_s,
+            Engage::AtTurningPoint => self.engage_now || t >= self.max_warmup_s(),
         };
         self.phase == Phase::Warmup && t >= self.warmup_s && due
     }
@@ -435,8 +446,10 @@ impl CommandLoop {
                 }
                 // The controller decides, told whether the measured median
                 // ILM just reversed (a controller that predicts the motion
-                // can tell a slow moment itself).
-                if t >= self.warmup_s && self.controller.ready(t, turning) {
+                // can tell a slow moment itself). Past the longest wait
+                // every scan counts as one (`ENGAGE_GRACE_S`).
+                let overdue = t >= self.warmup_s + self.engage_max_s;
+                if t >= self.warmup_s && self.controller.ready(t, turning || overdue) {
                     self.engage_now = true;
                 }
                 if m.ilm_median_um.is_some() {
@@ -737,6 +750,63 @@ mod tests {
             lp.on_scan(t, &scan(t - 0.06, z), None, &mut none).unwrap();
         }
         assert!(lp.engage_due(1.84), "the next regular turning point");
+    }
+
+    /// A controller that finds the motion slow only from `slow_from_s` on
+    /// (and then, as every controller, only at a turning point).
+    struct SlowFrom {
+        slow_from_s: f64,
+    }
+    impl Controller for SlowFrom {
+        fn name(&self) -> &'static str {
+            "slow-from"
+        }
+        fn on_scan(&mut self, _: f64, _: &ScanMeasurement, _: Option<TipPosition>) -> TipVelocity {
+            TipVelocity::ZERO
+        }
+        fn reset(&mut self) {}
+        fn ready(&self, now_s: f64, turning_point: bool) -> bool {
+            turning_point && now_s >= self.slow_from_s
+        }
+    }
+
+    /// The retina never turns (a steady descent): compensation does not
+    /// engage at the end of the longest wait for a turning point whatever
+    /// the retina does. From then on every scan counts as a turning point,
+    /// so a controller that judges the motion slow engages at the first
+    /// such scan; one that never does engages at the end of the grace.
+    #[test]
+    fn past_the_longest_wait_the_controller_picks_a_slow_moment() {
+        let mut none = |_: Fired| {};
+        let cfg = crate::presets::preset("paper-fig4a").unwrap();
+        let (warmup_s, _) = warmup_of(&cfg);
+        let overdue_s = warmup_s + ENGAGE_MAX_S;
+        for (slow_from_s, engaged_s) in [
+            (0.0, overdue_s),
+            (overdue_s + 1.0, overdue_s + 1.0),
+            (f64::INFINITY, overdue_s + ENGAGE_GRACE_S),
+        ] {
+            let c = SlowFrom { slow_from_s };
+            let mut lp = CommandLoop::new(&cfg, Box::new(c), None).unwrap();
+            assert_eq!(lp.max_warmup_s(), overdue_s + ENGAGE_GRACE_S);
+            let mut at = None;
+            for k in 1..200 {
+                let t = 0.1 * k as f64;
+                lp.on_scan(t, &scan(t - 0.05, 800.0 + t), None, &mut none)
+                    .unwrap();
+                // The loop asks at every command tick; scans come every 0.1 s.
+                if lp.engage_due(t + 0.005) {
+                    at = Some(t);
+                    break;
+                }
+            }
+            let at = at.expect("engages");
+            // At the first scan from then on (scans every 0.1 s).
+            assert!(
+                at >= engaged_s - 0.006 && at < engaged_s + 0.1,
+                "slow from {slow_from_s}: engaged at {at:.2} s, expected {engaged_s:.2}"
+            );
+        }
     }
 
     /// A wrongly segmented scan (the median ILM 180 um off in 0.1 s) that
