@@ -367,14 +367,19 @@ fn bad_controller_and_supervisor_values_exit_2() {
             "plan_scenario_scale",
         ),
         (
-            "plan_scenario_rate = 0.2",
+            "plan_scenario_rate = 0.5",
             "plan_scenario_rate = nan",
             "plan_scenario_rate",
         ),
         (
-            "pulse_rate_psd = 0.3",
+            "pulse_rate_psd = 0.03",
             "pulse_rate_psd = -0.3",
             "pulse_rate_psd",
+        ),
+        (
+            "pulse_beat_rate_cv = 0.05",
+            "pulse_beat_rate_cv = 0.9",
+            "pulse_beat_rate_cv",
         ),
         (
             "dropped_scan_rate = 0.0",
