@@ -761,8 +761,8 @@ impl RetinaEstimator {
         if !(phi0.is_finite() && x[2].is_finite()) || x[2] <= phi0 {
             return false;
         }
-        // The foot, on a 64-point grid (per sample and only for the pulse
-        // model: ~10 us per B5-scan).
+        // The foot, on a 64-point grid (per sample, pulse model only; not
+        // visible in the estimator's cost, docs/control.md, session 18).
         let mut foot = 0.0;
         let mut lo = f64::INFINITY;
         let mut y = *x;
