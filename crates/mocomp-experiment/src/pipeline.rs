@@ -199,7 +199,10 @@ pub struct CommandLoop {
     prev_fired: u8,
     warmup_s: f64,
     engage: Engage,
+    /// The longest wait for a turning point after the warm-up and the grace
+    /// after it (`ENGAGE_MAX_S`, `ENGAGE_GRACE_S`).
     engage_max_s: f64,
+    engage_grace_s: f64,
     engage_prev_ilm: Option<f64>,
     /// Acquisition mid-time of the scan behind `engage_prev_ilm`.
     engage_prev_t_s: f64,
@@ -247,16 +250,23 @@ fn warmup_of(cfg: &ExperimentConfig) -> (f64, Engage) {
     }
 }
 
+/// The wait for a turning point after the warm-up and the grace after it,
+/// s (both 0 where compensation engages as the warm-up ends).
+fn engage_waits_s(warmup_s: f64, engage: Engage) -> (f64, f64) {
+    if warmup_s > 0.0 && engage == Engage::AtTurningPoint {
+        (ENGAGE_MAX_S, ENGAGE_GRACE_S)
+    } else {
+        (0.0, 0.0)
+    }
+}
+
 /// Longest time before compensation engages (warm-up plus the longest
-/// wait for a turning point): a trial lasts at most this plus its length.
+/// wait for a turning point and the grace): a trial lasts at most this
+/// plus its length.
 pub fn max_warmup_s(cfg: &ExperimentConfig) -> f64 {
     let (warmup_s, engage) = warmup_of(cfg);
-    warmup_s
-        + if warmup_s > 0.0 && engage == Engage::AtTurningPoint {
-            ENGAGE_MAX_S + ENGAGE_GRACE_S
-        } else {
-            0.0
-        }
+    let (wait_s, grace_s) = engage_waits_s(warmup_s, engage);
+    warmup_s + wait_s + grace_s
 }
 
 impl CommandLoop {
@@ -314,7 +324,8 @@ impl CommandLoop {
             prev_fired: 0,
             warmup_s,
             engage,
-            engage_max_s: (max_warmup_s(cfg) - warmup_s - ENGAGE_GRACE_S).max(0.0),
+            engage_max_s: engage_waits_s(warmup_s, engage).0,
+            engage_grace_s: engage_waits_s(warmup_s, engage).1,
             engage_prev_ilm: None,
             engage_prev_t_s: f64::NEG_INFINITY,
             engage_last_delta: 0.0,
@@ -336,12 +347,7 @@ impl CommandLoop {
     }
     /// Longest warm-up including the wait for a turning point (s).
     pub fn max_warmup_s(&self) -> f64 {
-        self.warmup_s
-            + if self.engage == Engage::AtTurningPoint && self.engage_max_s > 0.0 {
-                self.engage_max_s + ENGAGE_GRACE_S
-            } else {
-                0.0
-            }
+        self.warmup_s + self.engage_max_s + self.engage_grace_s
     }
     /// When the injection started (NaN before).
     pub fn inject_start_s(&self) -> f64 {
