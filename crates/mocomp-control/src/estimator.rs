@@ -761,17 +761,21 @@ impl RetinaEstimator {
         if !(phi0.is_finite() && x[2].is_finite()) || x[2] <= phi0 {
             return false;
         }
-        // The foot, on a 64-point grid (per sample, pulse model only; not
-        // visible in the estimator's cost, docs/control.md, session 18).
-        let mut foot = 0.0;
-        let mut lo = f64::INFINITY;
-        let mut y = *x;
+        // The foot (the waveform's minimum, of the shape scaled by the
+        // amplitude's sign), on a 64-point grid (per sample, pulse model
+        // only; not visible in the estimator's cost, docs/control.md,
+        // session 18).
+        let sign = if x[4] < 0.0 { -1.0 } else { 1.0 };
+        let (mut foot, mut lo) = (0.0, f64::INFINITY);
         for k in 0..64 {
-            y[2] = tau * k as f64 / 64.0;
-            let v = Model::pulse_wave(&y).0 / x[4].abs().max(1e-9);
+            let phi = tau * k as f64 / 64.0;
+            // The shape only (`pulse_wave` also takes the derivative).
+            let (s2, c2) = (2.0 * phi).sin_cos();
+            let (s3, c3) = (3.0 * phi).sin_cos();
+            let v = sign * (phi.sin() + x[5] * c2 + x[6] * s2 + x[7] * c3 + x[8] * s3);
             if v < lo {
                 lo = v;
-                foot = y[2];
+                foot = phi;
             }
         }
         let start = phi0.rem_euclid(tau);

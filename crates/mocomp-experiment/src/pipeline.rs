@@ -278,6 +278,7 @@ impl CommandLoop {
         insertion: Option<InsertionController>,
     ) -> Result<Self, ExperimentError> {
         let (warmup_s, engage) = warmup_of(cfg);
+        let (engage_max_s, engage_grace_s) = engage_waits_s(warmup_s, engage);
         let (timeout_s, inject_len_s) = match &cfg.task {
             TaskConfig::Injection {
                 insertion_timeout_s,
@@ -324,8 +325,8 @@ impl CommandLoop {
             prev_fired: 0,
             warmup_s,
             engage,
-            engage_max_s: engage_waits_s(warmup_s, engage).0,
-            engage_grace_s: engage_waits_s(warmup_s, engage).1,
+            engage_max_s,
+            engage_grace_s,
             engage_prev_ilm: None,
             engage_prev_t_s: f64::NEG_INFINITY,
             engage_last_delta: 0.0,
