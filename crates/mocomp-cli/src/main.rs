@@ -9,7 +9,7 @@ mod dataset;
 mod eval;
 mod figures;
 mod replay;
-mod ros;
+mod ros_args;
 mod segment;
 #[cfg(feature = "unet")]
 mod train;
@@ -205,10 +205,10 @@ enum Cmd {
     },
     /// The pipeline as a ROS 1 node: B-scans and robot pose in, tip
     /// velocities out (the authors' topics by default).
-    Node(ros::NodeArgs),
+    Node(ros_args::NodeArgs),
     /// The digital twin as ROS 1 nodes: an OCT publishing B-scans and a robot
     /// taking velocity commands and publishing its pose, in real time.
-    TwinNode(ros::TwinNodeArgs),
+    TwinNode(ros_args::TwinNodeArgs),
     /// Segment grey B-scan images (PNG, JPEG, TIFF) and write overlays and
     /// per-A-scan surface rows.
     Segment {
@@ -357,8 +357,8 @@ fn dispatch(cli: Cli) -> Result<()> {
             controller,
             out,
         } => replay::run(&file, &seg, controller, out.as_deref()),
-        Cmd::Node(args) => ros::node(&args),
-        Cmd::TwinNode(args) => ros::twin_node(&args),
+        Cmd::Node(args) => ros_args::node(&args),
+        Cmd::TwinNode(args) => ros_args::twin_node(&args),
         Cmd::Compare {
             exp,
             seeds,
@@ -568,7 +568,7 @@ fn run_and_write(
         ),
         None => None,
     };
-    let mut no = mocomp_experiment::pipeline::NoObserver;
+    let mut no = mocomp_experiment::NoObserver;
     let observer: &mut dyn mocomp_experiment::LoopObserver = match recorder.as_mut() {
         Some(r) => r,
         None => &mut no,
@@ -576,9 +576,12 @@ fn run_and_write(
     let res = mocomp_experiment::run_observed(cfg, segmenters(), observer, &mut |f| {
         pb.set_position((f * 1000.0) as u64)
     })
-    .map_err(|e| match e {
-        ExperimentError::Runtime(_) => anyhow::Error::new(e),
-        other => user(other),
+    .map_err(|e| {
+        if e.is_bad_input() {
+            user(e)
+        } else {
+            anyhow::Error::new(e)
+        }
     })?;
     pb.finish_and_clear();
     let recorded = match (recorder, record) {

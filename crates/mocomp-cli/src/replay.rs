@@ -62,9 +62,10 @@ pub fn run(
         "  measurements: {} scans with a different median ILM; {} fault-tampered scans reused as recorded",
         r.measurements_differing, r.tampered_reused
     );
-    if let Some((t, a, b)) = r.first_difference {
+    if let Some(d) = r.first_difference {
         println!(
-            "  first difference at t = {t:.3} s: recorded {a:+.6} mm/s, replayed {b:+.6} mm/s"
+            "  first difference at t = {:.3} s: recorded {:+.6} mm/s, replayed {:+.6} mm/s",
+            d.t_s, d.recorded_mm_per_s, d.replayed_mm_per_s
         );
     }
     if let Some(p) = out {

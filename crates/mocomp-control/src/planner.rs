@@ -302,8 +302,27 @@ mod tests {
         }
     }
 
+    /// How the planner's robot model followed the goal ([`track`]).
+    #[derive(Debug, Clone, Copy)]
+    struct Tracking {
+        /// Worst error after the first second, um.
+        worst_um: f64,
+        /// Largest acceleration used, um/s^2.
+        accel_used_um_per_s2: f64,
+    }
+
+    /// How the finely simulated robot followed the goal ([`track_fine`]),
+    /// after the first second.
+    #[derive(Debug, Clone, Copy)]
+    struct FineTracking {
+        /// Worst error, um.
+        worst_um: f64,
+        /// RMS error, um.
+        rms_um: f64,
+    }
+
     /// Simulates the planner's own robot model closed around the planner.
-    fn track(goal: &dyn Fn(f64) -> f64, t_end: f64) -> (f64, f64) {
+    fn track(goal: &dyn Fn(f64) -> f64, t_end: f64) -> Tracking {
         let m = model();
         let mut p = Planner::new(m);
         let (mut z, mut v) = (goal(0.0), 0.0);
@@ -326,12 +345,15 @@ mod tests {
                 worst = worst.max((z - goal(t)).abs());
             }
         }
-        (worst, amax_used)
+        Tracking {
+            worst_um: worst,
+            accel_used_um_per_s2: amax_used,
+        }
     }
 
     /// Like `track`, but the robot is simulated in 1 ms steps with its
     /// own latency queue and a low-speed deficit (as the twin's axis).
-    fn track_fine(goal: &dyn Fn(f64) -> f64, t_end: f64) -> (f64, f64) {
+    fn track_fine(goal: &dyn Fn(f64) -> f64, t_end: f64) -> FineTracking {
         let m = model();
         let mut p = Planner::new(m);
         let (mut z, mut v, mut tgt) = (goal(0.0), 0.0, 0.0);
@@ -372,7 +394,10 @@ mod tests {
                 n += 1.0;
             }
         }
-        (worst, (s2 / n).sqrt())
+        FineTracking {
+            worst_um: worst,
+            rms_um: (s2 / n).sqrt(),
+        }
     }
 
     #[test]
@@ -382,7 +407,10 @@ mod tests {
             let ph = std::f64::consts::TAU * t;
             60.0 * (0.8 * ph.sin() + 0.3 * (2.0 * ph - 0.6).sin() + 0.12 * (3.0 * ph - 1.2).sin())
         };
-        let (worst, rms) = track_fine(&wave, 10.0);
+        let FineTracking {
+            worst_um: worst,
+            rms_um: rms,
+        } = track_fine(&wave, 10.0);
         assert!(
             worst < 8.0 && rms < 3.0,
             "worst {worst:.2} um, RMS {rms:.2} um"
@@ -391,7 +419,7 @@ mod tests {
 
     #[test]
     fn follows_a_slow_sinusoid_without_lag() {
-        let (worst, _) = track(&|t| 100.0 * (std::f64::consts::TAU * t / 5.0).sin(), 10.0);
+        let worst = track(&|t| 100.0 * (std::f64::consts::TAU * t / 5.0).sin(), 10.0).worst_um;
         assert!(worst < 0.5, "worst error {worst} um");
     }
 
@@ -400,7 +428,10 @@ mod tests {
         // A 50 um step at 2 s: the planner starts moving before it (it sees
         // the goal ahead) and never exceeds the acceleration limit.
         let goal = |t: f64| if t < 2.0 { 0.0 } else { 50.0 };
-        let (worst, amax_used) = track(&goal, 4.0);
+        let Tracking {
+            worst_um: worst,
+            accel_used_um_per_s2: amax_used,
+        } = track(&goal, 4.0);
         assert!(amax_used <= 5000.0 + 1e-6, "{amax_used}");
         // A bang-bang move of 50 um at 5 mm/s^2 takes 0.2 s; centred on the
         // step the error stays below ~25 um.

@@ -3,7 +3,7 @@
 //! (its prediction for now + its horizon, 0.05 s), for offline analysis.
 //! `cargo run --release -p mocomp-experiment --example loop_probe -- physio-supine 16 > probe.txt`
 use mocomp_experiment::{
-    presets, run_observed, BuiltinSegmenters, ExperimentError, LoopEvent, LoopObserver, Sample,
+    presets, run_observed, BuiltinSegmenters, LoopEvent, LoopObserver, Sample,
 };
 
 /// Prints every event of interest; `est` sees the same scans as the
@@ -12,7 +12,7 @@ struct Print {
     est: mocomp_control::RetinaEstimator,
 }
 impl LoopObserver for Print {
-    fn event(&mut self, e: &LoopEvent) -> Result<(), ExperimentError> {
+    fn event(&mut self, e: &LoopEvent) -> Result<(), mocomp_loop::LoopError> {
         if let LoopEvent::Scan {
             t_s, measurement, ..
         } = e
@@ -60,7 +60,7 @@ impl LoopObserver for Print {
         }
         Ok(())
     }
-    fn sample(&mut self, s: &Sample) -> Result<(), ExperimentError> {
+    fn sample(&mut self, s: &Sample) -> Result<(), mocomp_loop::LoopError> {
         println!(
             "sample {:.3} {:.3} {:.3} {:.3}",
             s.t_s, s.retina_z_um, s.needle_tip_z_um, s.distance_error_um

@@ -1,15 +1,44 @@
-//! Replay: the recorded scans and loop calls go through a fresh pipeline
-//! (possibly with another segmenter or controller) and its commands are
-//! compared with the recorded ones. With the recorded settings the commands
-//! are reproduced exactly.
+//! Replay: the loop's third adapter. The recorded scans and loop calls go
+//! through a fresh pipeline and [`Driver`] (possibly with another segmenter
+//! or controller) and its commands are compared with the recorded ones.
+//! With the recorded settings the commands are reproduced exactly.
 
 use crate::config::ExperimentConfig;
-use crate::pipeline::{CommandLoop, LoopEvent, Perception, TrialStart};
-use crate::runner::{make_insertion, trial_controller, SegmenterFactory};
+use crate::setup::{make_insertion, trial_controller, SegmenterFactory};
 use crate::ExperimentError;
-use mocomp_core::{B5Scan, ScanGeometry, TipVelocity};
+use mocomp_core::{B5Scan, ScanGeometry, TipPosition, TipVelocity};
+use mocomp_loop::{
+    BscanArrival, CommandLoop, Driver, LoopError, LoopEvent, MeasuredScan, NoObserver, Perception,
+    Plant, RetinaSample, ScanArrival, TrialStart,
+};
 use mocomp_perception::ScanMeasurement;
 use std::collections::VecDeque;
+
+/// The recorded robot reading, and what the replayed loop sent.
+#[derive(Default)]
+struct ReplayPlant {
+    robot: Option<TipPosition>,
+    sent: Option<TipVelocity>,
+}
+
+impl Plant for ReplayPlant {
+    fn robot(&mut self, _t_s: f64) -> Option<TipPosition> {
+        self.robot
+    }
+    fn send(&mut self, _t_s: f64, v: TipVelocity) -> Result<(), LoopError> {
+        self.sent = Some(v);
+        Ok(())
+    }
+}
+
+/// A command that differs: when, and the recorded and replayed Z
+/// velocities (mm/s; NaN where none was sent).
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
+pub struct CommandDifference {
+    pub t_s: f64,
+    pub recorded_mm_per_s: f64,
+    pub replayed_mm_per_s: f64,
+}
 
 /// How the replayed commands compare with the recorded ones.
 #[derive(Debug, Clone, PartialEq, Default, serde::Serialize)]
@@ -30,8 +59,8 @@ pub struct ReplayReport {
     /// B-scan samples streamed ahead of their B5-scan, replayed as recorded
     /// (the B5-scan itself is recorded, and re-measured, only when whole).
     pub bscans_reused: usize,
-    /// First differing command: (t_s, recorded, replayed) Z velocity.
-    pub first_difference: Option<(f64, f64, f64)>,
+    /// The first differing command.
+    pub first_difference: Option<CommandDifference>,
     #[serde(skip)]
     sum_sq: f64,
 }
@@ -39,7 +68,7 @@ pub struct ReplayReport {
 struct TrialState {
     trial: usize,
     perception: Perception,
-    lp: CommandLoop,
+    driver: Driver,
     /// Measurements of scans not yet handed to the loop (FIFO, as the
     /// runner's pipeline stage).
     measured: VecDeque<ScanMeasurement>,
@@ -79,7 +108,10 @@ impl<'a> Replayer<'a> {
         self.state = Some(TrialState {
             trial: t.trial,
             perception: Perception::new(segmenter, &self.geometry, t.seed),
-            lp: CommandLoop::new(&self.cfg, controller, insertion)?,
+            driver: Driver::new(
+                t.trial,
+                CommandLoop::new(&self.cfg.loop_config(), controller, insertion)?,
+            ),
             measured: VecDeque::new(),
         });
         self.report.trials += 1;
@@ -89,8 +121,8 @@ impl<'a> Replayer<'a> {
     fn state(&mut self, trial: usize) -> Result<&mut TrialState, ExperimentError> {
         match self.state.as_mut() {
             Some(s) if s.trial == trial => Ok(s),
-            _ => Err(ExperimentError::Runtime(format!(
-                "recording: data of trial {trial} before its trial start"
+            _ => Err(ExperimentError::Recording(format!(
+                "data of trial {trial} before its trial start"
             ))),
         }
     }
@@ -99,10 +131,10 @@ impl<'a> Replayer<'a> {
     /// runner did (the needle fit's random draws stay in step).
     pub fn scan(&mut self, trial: usize, scan: &B5Scan) -> Result<(), ExperimentError> {
         scan.check(&self.geometry)
-            .map_err(|e| ExperimentError::Runtime(format!("recorded scan {}: {e}", scan.seq)))?;
+            .map_err(|e| ExperimentError::Recording(format!("recorded scan {}: {e}", scan.seq)))?;
         let st = self.state(trial)?;
-        let (m, _) = st.perception.measure(scan, &mut |_| false)?;
-        st.measured.push_back(m);
+        let m = st.perception.measure(scan, &mut |_| false)?;
+        st.measured.push_back(m.measurement);
         self.report.scans += 1;
         Ok(())
     }
@@ -111,11 +143,13 @@ impl<'a> Replayer<'a> {
         let (Some(a), Some(b)) = (recorded, replayed) else {
             if recorded.is_some() != replayed.is_some() {
                 self.report.commands += 1;
-                self.report.first_difference.get_or_insert((
-                    t_s,
-                    recorded.map_or(f64::NAN, |v| v.vz_mm_per_s),
-                    replayed.map_or(f64::NAN, |v| v.vz_mm_per_s),
-                ));
+                self.report
+                    .first_difference
+                    .get_or_insert(CommandDifference {
+                        t_s,
+                        recorded_mm_per_s: recorded.map_or(f64::NAN, |v| v.vz_mm_per_s),
+                        replayed_mm_per_s: replayed.map_or(f64::NAN, |v| v.vz_mm_per_s),
+                    });
             }
             return;
         };
@@ -128,7 +162,11 @@ impl<'a> Replayer<'a> {
         } else {
             self.report
                 .first_difference
-                .get_or_insert((t_s, a.vz_mm_per_s, b.vz_mm_per_s));
+                .get_or_insert(CommandDifference {
+                    t_s,
+                    recorded_mm_per_s: a.vz_mm_per_s,
+                    replayed_mm_per_s: b.vz_mm_per_s,
+                });
         }
         let d = if d.is_finite() { d } else { f64::INFINITY };
         self.report.max_abs_diff_mm_per_s = self.report.max_abs_diff_mm_per_s.max(d);
@@ -138,9 +176,11 @@ impl<'a> Replayer<'a> {
 
     /// Re-issues one recorded loop call and compares its command.
     pub fn event(&mut self, e: &LoopEvent) -> Result<(), ExperimentError> {
+        let mut plant = ReplayPlant::default();
+        let obs = &mut NoObserver;
         match e {
             LoopEvent::Engage { trial, t_s, robot } => {
-                self.state(*trial)?.lp.engage(*t_s, *robot);
+                self.state(*trial)?.driver.engage(*t_s, *robot, obs)?;
             }
             LoopEvent::Scan {
                 trial,
@@ -154,20 +194,28 @@ impl<'a> Replayer<'a> {
             } => {
                 let st = self.state(*trial)?;
                 let mut m = st.measured.pop_front().ok_or_else(|| {
-                    ExperimentError::Runtime(format!(
-                        "recording: scan {seq} reached the controller but was never recorded"
+                    ExperimentError::Recording(format!(
+                        "scan {seq} reached the controller but was never recorded"
                     ))
                 })?;
-                let mut reused = false;
                 if *tampered {
                     m = **measurement;
-                    reused = true;
                 }
                 let differs = m.ilm_median_um != measurement.ilm_median_um;
-                let step = st.lp.on_scan(*t_s, &m, *robot, &mut |_| {})?;
-                self.report.tampered_reused += reused as usize;
+                let arrival = ScanArrival {
+                    at_s: *t_s,
+                    measured: MeasuredScan {
+                        measurement: m,
+                        tampered: *tampered,
+                    },
+                    t_start_s: f64::NAN,
+                    t_end_s: f64::NAN,
+                    received_s: *t_s,
+                };
+                st.driver.scan(*t_s, &arrival, *robot, &mut plant, obs)?;
+                self.report.tampered_reused += *tampered as usize;
                 self.report.measurements_differing += differs as usize;
-                self.compare(*t_s, Some(*command), Some(step.command));
+                self.compare(*t_s, Some(*command), plant.sent);
             }
             LoopEvent::Tick {
                 trial,
@@ -177,26 +225,33 @@ impl<'a> Replayer<'a> {
                 ..
             } => {
                 let st = self.state(*trial)?;
-                let v = st.lp.on_tick(*t_s, *robot, &mut |_| {});
+                let v = st.driver.tick_now(*t_s, *robot, &mut plant, obs)?;
                 self.compare(*t_s, *command, v);
             }
             LoopEvent::EndStep { trial, t_s, .. } => {
-                self.state(*trial)?.lp.end_step(*t_s);
+                self.state(*trial)?.driver.end_step(*t_s, obs)?;
             }
             LoopEvent::EndInjection { trial, t_s } => {
-                self.state(*trial)?.lp.end_injection(*t_s);
+                self.state(*trial)?.driver.end_injection(*t_s, obs)?;
             }
             LoopEvent::Bscan {
                 trial,
                 t_s,
+                seq,
                 b,
                 sample_t_s,
                 dz_um,
-                ..
             } => {
-                self.state(*trial)?
-                    .lp
-                    .on_bscan(*t_s, *b, *sample_t_s, *dz_um);
+                let arrival = BscanArrival {
+                    at_s: *t_s,
+                    seq: *seq,
+                    b: *b,
+                    sample: RetinaSample {
+                        t_s: *sample_t_s,
+                        dz_um: *dz_um,
+                    },
+                };
+                self.state(*trial)?.driver.bscan(*t_s, &arrival, obs)?;
                 self.report.bscans_reused += 1;
             }
             LoopEvent::Supervisor { .. } => {}

@@ -31,7 +31,6 @@ pub struct Scene {
 /// 80% of the way down to the RPE (about 1 in 3 scenes inside the retina,
 /// like the authors' data where most tips are below the ILM).
 pub fn render_scene(spec: &TwinSpec, scene_seed: u64) -> Result<Scene, ExperimentError> {
-    let rt = |e: String| ExperimentError::Runtime(e);
     let motion = Motion::new(
         &MotionSpec::Sinusoid {
             amplitude_um: 50.0,
@@ -42,8 +41,9 @@ pub fn render_scene(spec: &TwinSpec, scene_seed: u64) -> Result<Scene, Experimen
         scene_seed,
         2.0,
     )
-    .map_err(|e| rt(e.to_string()))?;
-    let mut twin = Twin::new(spec, motion, scene_seed, true).map_err(|e| rt(e.to_string()))?;
+    .map_err(|e| ExperimentError::Config(e.to_string()))?;
+    let mut twin = Twin::new(spec, motion, scene_seed, true)
+        .map_err(|e| ExperimentError::Config(e.to_string()))?;
     let mut rng = Rng::derive(scene_seed, "scene-tip");
     let thick = twin.eye().thickness_um(spec.geometry.a_scans / 2);
     let h = if rng.uniform() < 0.35 {
@@ -58,15 +58,14 @@ pub fn render_scene(spec: &TwinSpec, scene_seed: u64) -> Result<Scene, Experimen
     let mut t = 0.05;
     loop {
         twin.advance_to(t);
-        if twin
-            .poll_scan(t, &mut scan)
-            .map_err(|e| rt(e.to_string()))?
-        {
+        if twin.poll_scan(t, &mut scan)? {
             break;
         }
         t += 0.05;
         if t > 2.0 {
-            return Err(rt("the twin produced no scan in 2 s".into()));
+            return Err(ExperimentError::Twin(mocomp_twin::TwinError::Config(
+                "the twin produced no scan in 2 s".into(),
+            )));
         }
     }
     Ok(Scene {
@@ -162,14 +161,11 @@ pub fn evaluate_segmenter(
         let seed = EVAL_SEED_BASE + first + i as u64;
         let scene = render_scene(spec, seed)?;
         let t0 = clock_ms();
-        seg.segment(&scene.scan, &mut labels)
-            .map_err(|e| ExperimentError::Runtime(e.to_string()))?;
+        seg.segment(&scene.scan, &mut labels)?;
         ms += clock_ms() - t0;
-        let truth = scene
-            .scan
-            .truth
-            .as_ref()
-            .ok_or_else(|| ExperimentError::Runtime("scene without truth".into()))?;
+        let truth = scene.scan.truth.as_ref().ok_or(ExperimentError::Segmenter(
+            mocomp_perception::PerceptionError::NoTruth,
+        ))?;
         sp.extract(&labels);
         st.extract(truth);
         for (p, t, out, miss, tot) in [

@@ -5,8 +5,8 @@
 
 use mocomp_core::{B5Scan, ScanSource};
 use mocomp_experiment::{
-    presets, run, run_observed, BuiltinSegmenters, ControllerConfig, ExperimentError, LoopEvent,
-    LoopObserver, Perception,
+    presets, run, run_observed, BuiltinSegmenters, ControllerConfig, LoopEvent, LoopObserver,
+    Perception,
 };
 use mocomp_perception::{ClassicalSegmenter, OracleSegmenter, Segmenter};
 use mocomp_twin::{Motion, MotionSpec, Twin, TwinSpec, DT_S};
@@ -38,7 +38,9 @@ fn streamed_equals_whole(make: &dyn Fn() -> Box<dyn Segmenter>, pixels: bool, fr
             // Handed out once acquired, in order.
             assert_eq!(b, handed);
             assert!(f.t_bscan_s[b] + 0.5 * spec.timing.bscan_s <= now + 1e-9);
-            if let Some((_, dz)) = streamed.measure_bscan(f, b, None).unwrap() {
+            if let Some(mocomp_loop::RetinaSample { dz_um: dz, .. }) =
+                streamed.measure_bscan(f, b, None).unwrap()
+            {
                 assert!(dz.is_finite());
                 samples += 1;
             }
@@ -51,7 +53,7 @@ fn streamed_equals_whole(make: &dyn Fn() -> Box<dyn Segmenter>, pixels: bool, fr
             }
             handed = 0;
             let a = streamed.finish(&scan).unwrap();
-            let (b, _) = whole.measure(&scan, &mut |_| false).unwrap();
+            let b = whole.measure(&scan, &mut |_| false).unwrap().measurement;
             // Debug text: the observation's unused slots are NaN.
             assert_eq!(format!("{a:?}"), format!("{b:?}"), "scan {}", scan.seq);
             done += 1;
@@ -103,7 +105,7 @@ struct Early {
     scans: Vec<(u64, f64)>,
 }
 impl LoopObserver for Early {
-    fn event(&mut self, e: &LoopEvent) -> Result<(), ExperimentError> {
+    fn event(&mut self, e: &LoopEvent) -> Result<(), mocomp_loop::LoopError> {
         match e {
             LoopEvent::Bscan { seq, t_s, .. } => self.bscans.push((*seq, *t_s)),
             LoopEvent::Scan { seq, t_s, .. } => self.scans.push((*seq, *t_s)),

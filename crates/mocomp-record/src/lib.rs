@@ -27,8 +27,7 @@
 use mcap::records::{MessageHeader, Metadata, Record};
 use mcap::WriteOptions;
 use mocomp_core::{B5Scan, BScan, TipPosition, TipVelocity};
-use mocomp_experiment::pipeline::{LoopEvent, LoopObserver, TrialStart};
-use mocomp_experiment::{ExperimentError, Sample};
+use mocomp_loop::{LoopError, LoopEvent, LoopObserver, Sample, TrialStart};
 use mocomp_ros::msg::{Header, Image, PoseStamped, Quaternion, Time, Vector3};
 use mocomp_ros::RosMessage;
 use serde::{Deserialize, Serialize};
@@ -410,22 +409,22 @@ impl Drop for Recorder {
     }
 }
 
-fn runtime(e: RecordError) -> ExperimentError {
-    ExperimentError::Runtime(e.to_string())
+fn observer(e: RecordError) -> LoopError {
+    LoopError::Observer(Box::new(e))
 }
 
 impl LoopObserver for Recorder {
-    fn trial_start(&mut self, t: &TrialStart) -> Result<(), ExperimentError> {
-        self.record_trial(t).map_err(runtime)
+    fn trial_start(&mut self, t: &TrialStart) -> Result<(), LoopError> {
+        self.record_trial(t).map_err(observer)
     }
-    fn scan(&mut self, trial: usize, scan: &B5Scan) -> Result<(), ExperimentError> {
-        self.record_scan(trial, scan).map_err(runtime)
+    fn scan(&mut self, trial: usize, scan: &B5Scan) -> Result<(), LoopError> {
+        self.record_scan(trial, scan).map_err(observer)
     }
-    fn event(&mut self, e: &LoopEvent) -> Result<(), ExperimentError> {
-        self.record_event(e).map_err(runtime)
+    fn event(&mut self, e: &LoopEvent) -> Result<(), LoopError> {
+        self.record_event(e).map_err(observer)
     }
-    fn sample(&mut self, s: &Sample) -> Result<(), ExperimentError> {
-        self.record_truth(s).map_err(runtime)
+    fn sample(&mut self, s: &Sample) -> Result<(), LoopError> {
+        self.record_truth(s).map_err(observer)
     }
 }
 
@@ -593,111 +592,10 @@ impl Recording {
 /// A mono8 (or mono16 / 32FC1, scaled to 8 bits) image as a B-scan; mono16
 /// keeps its top 8 bits.
 pub fn image_to_bscan(img: &Image) -> Result<BScan, String> {
-    image_to_bscan_with(img, 8)
-}
-
-/// As [`image_to_bscan`], with mono16 values shifted right by `mono16_shift`
-/// bits and clamped to 255 (8 keeps the top byte of full-range 16-bit data;
-/// 4 suits 12-bit data in 16-bit words).
-pub fn image_to_bscan_with(img: &Image, mono16_shift: u32) -> Result<BScan, String> {
-    let (w, h) = (img.width as usize, img.height as usize);
-    let bpp = match img.encoding.as_str() {
-        "mono8" | "8UC1" => 1,
-        "mono16" | "16UC1" => 2,
-        "32FC1" => 4,
-        e => {
-            return Err(format!(
-                "unsupported image encoding `{e}` (mono8, mono16, 32FC1)"
-            ))
-        }
-    };
-    let step = img.step as usize;
-    if step < w * bpp || img.data.len() < step * h {
-        return Err(format!(
-            "image of {w} x {h} ({}) has step {step} and {} bytes, needs at least {}",
-            img.encoding,
-            img.data.len(),
-            w * bpp * h
-        ));
-    }
-    let mut px = vec![0u8; w * h];
-    for r in 0..h {
-        let row = &img.data[r * step..r * step + w * bpp];
-        let out = &mut px[r * w..(r + 1) * w];
-        match bpp {
-            1 => out.copy_from_slice(row),
-            2 => {
-                for (o, c) in out.iter_mut().zip(row.chunks_exact(2)) {
-                    let v = if img.is_bigendian != 0 {
-                        u16::from_be_bytes([c[0], c[1]])
-                    } else {
-                        u16::from_le_bytes([c[0], c[1]])
-                    };
-                    *o = (v >> mono16_shift.min(15)).min(255) as u8;
-                }
-            }
-            _ => {
-                for (o, c) in out.iter_mut().zip(row.chunks_exact(4)) {
-                    let b = [c[0], c[1], c[2], c[3]];
-                    let v = if img.is_bigendian != 0 {
-                        f32::from_be_bytes(b)
-                    } else {
-                        f32::from_le_bytes(b)
-                    };
-                    // 32FC1 intensities are taken as 0..1 (non-finite -> 0).
-                    *o = if v.is_finite() {
-                        (v.clamp(0.0, 1.0) * 255.0).round() as u8
-                    } else {
-                        0
-                    };
-                }
-            }
-        }
-    }
+    let (w, h, px) = (
+        img.width as usize,
+        img.height as usize,
+        img.to_gray8(8).map_err(|e| e.to_string())?,
+    );
     BScan::from_row_major(w, h, &px).map_err(|e| e.to_string())
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    fn img(enc: &str, bpp: usize, px: &[u8]) -> Image {
-        Image {
-            header: Header::default(),
-            height: 1,
-            width: (px.len() / bpp) as u32,
-            encoding: enc.into(),
-            is_bigendian: 0,
-            step: px.len() as u32,
-            data: px.to_vec(),
-        }
-    }
-
-    #[test]
-    fn encodings_become_8_bit_b_scans() {
-        let b = image_to_bscan(&img("mono8", 1, &[0, 7, 255])).unwrap();
-        assert_eq!((b.get(0, 0), b.get(1, 0), b.get(2, 0)), (0, 7, 255));
-        // mono16 little-endian: 0x1234 -> top byte 0x12; 12-bit 0x0fff -> 255 with shift 4.
-        let m16 = img("mono16", 2, &[0x34, 0x12, 0xff, 0x0f]);
-        let b = image_to_bscan(&m16).unwrap();
-        assert_eq!((b.get(0, 0), b.get(1, 0)), (0x12, 0x0f));
-        let b = image_to_bscan_with(&m16, 4).unwrap();
-        assert_eq!((b.get(0, 0), b.get(1, 0)), (255, 255));
-        let mut f = Vec::new();
-        for v in [0.0f32, 0.5, 2.0, f32::NAN] {
-            f.extend_from_slice(&v.to_le_bytes());
-        }
-        let b = image_to_bscan(&img("32FC1", 4, &f)).unwrap();
-        assert_eq!(
-            (b.get(0, 0), b.get(1, 0), b.get(2, 0), b.get(3, 0)),
-            (0, 128, 255, 0)
-        );
-        let e = image_to_bscan(&img("rgb8", 3, &[1, 2, 3])).unwrap_err();
-        assert!(e.contains("unsupported image encoding `rgb8`"), "{e}");
-        let mut short = img("mono8", 1, &[1, 2, 3]);
-        short.data.truncate(2);
-        assert!(image_to_bscan(&short)
-            .unwrap_err()
-            .contains("needs at least 3"));
-    }
 }

@@ -9,12 +9,14 @@
 //! against a real `roscore` and `rostopic` (the integration tests of
 //! `mocomp-cli`).
 
+pub mod image;
 pub mod msg;
 pub mod node;
 pub mod tcpros;
 pub mod testing;
 pub mod xmlrpc;
 
+pub use image::ImageError;
 pub use msg::RosMessage;
 pub use node::{Node, NodeOptions, Publisher, Subscriber};
 

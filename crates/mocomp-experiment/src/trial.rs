@@ -1,0 +1,384 @@
+//! One trial in the twin: the twin runner's adapter around the loop's
+//! [`Driver`]. A discrete-time simulation at the twin's physics step; the
+//! twin hands out B-scans and B5-scans as they are acquired, faults act on
+//! them, perception measures them, and each measurement reaches the driver
+//! when the simulated pipeline is done with it (its latency from the
+//! twin's timing model, never from the wall clock, so runs are
+//! bit-reproducible).
+
+use crate::config::ExperimentConfig;
+use crate::faults::Faults;
+use crate::results::{Intervention, RunResult, ScanEvent, TrialOutcome};
+use crate::setup::{make_controller, make_insertion, place_tip, trial_motion, SegmenterFactory};
+use crate::ExperimentError;
+use mocomp_core::{B5Scan, ScanSource, TipPosition, TipRobot, TipVelocity};
+use mocomp_loop::{
+    BscanArrival, CommandLoop, Driver, LoopError, LoopObserver, MeasuredScan, Perception, Phase,
+    Plant, Sample, ScanArrival, TrialStart,
+};
+use mocomp_perception::Corruption;
+use mocomp_twin::Twin;
+use std::collections::BTreeMap;
+
+/// The twin as the loop's robot, with the command and encoder faults.
+struct TwinPlant<'a> {
+    twin: &'a mut Twin,
+    faults: &'a mut Faults,
+}
+
+impl Plant for TwinPlant<'_> {
+    fn robot(&mut self, t_s: f64) -> Option<TipPosition> {
+        let reading = self.twin.measured(t_s);
+        self.faults.robot(t_s, reading)
+    }
+    /// The robot is told `v` unless the lost-command fault eats it.
+    fn send(&mut self, t_s: f64, v: TipVelocity) -> Result<(), LoopError> {
+        if !self.faults.lose_command() {
+            self.twin
+                .command(t_s, v)
+                .map_err(|e| LoopError::Robot(Box::new(e)))?;
+        }
+        Ok(())
+    }
+}
+
+/// A B5-scan streaming through the pipeline B-scan by B-scan.
+struct StreamFrame {
+    seq: u64,
+    /// A fault drops the whole scan (decided at its first B-scan).
+    dropped: bool,
+    corrupt: Option<Corruption>,
+    /// A latency spike (fault), drawn at its first B-scan: it holds up the
+    /// B-scans from there on and the whole scan.
+    spike_s: f64,
+    /// B-scans measured so far.
+    next: usize,
+    /// When the pipeline is free for its next B-scan.
+    free_s: f64,
+}
+
+/// The simulated processing stage: perception, faults, and when each
+/// measurement is done.
+struct Pipeline {
+    perception: Perception,
+    /// Each B-scan is measured as it is acquired.
+    stream: bool,
+    /// B-scan time and each B-scan's share of the processing time (s).
+    bscan_s: f64,
+    share_s: f64,
+    n_bscans: usize,
+    a_scans: usize,
+    frame: Option<StreamFrame>,
+    /// When the pipeline is free for the next B5-scan (s).
+    free_s: f64,
+}
+
+impl Pipeline {
+    /// B-scan `b` of the B5-scan `f` was acquired: a new frame draws its
+    /// faults, and the B-scan is measured unless its frame was dropped.
+    fn bscan(
+        &mut self,
+        f: &B5Scan,
+        b: usize,
+        faults: &mut Faults,
+        driver: &mut Driver,
+    ) -> Result<(), ExperimentError> {
+        if b == 0 {
+            let dropped = faults.drop_scan(f.t_start_s);
+            let corrupt = if dropped {
+                None
+            } else {
+                faults.wrong_draw(self.a_scans)
+            };
+            let spike_s = if dropped {
+                0.0
+            } else {
+                faults.latency_spike_s()
+            };
+            self.frame = Some(StreamFrame {
+                seq: f.seq,
+                dropped,
+                corrupt,
+                spike_s,
+                next: 0,
+                free_s: self.free_s + spike_s,
+            });
+        }
+        let Some(mut fr) = self.frame.take() else {
+            return Ok(());
+        };
+        if fr.seq == f.seq && !fr.dropped {
+            self.measure_bscan(&mut fr, f, b, driver)?;
+        }
+        self.frame = Some(fr);
+        Ok(())
+    }
+
+    /// Measures B-scan `b` of a streaming frame; its sample reaches the
+    /// controller when the pipeline is done with it.
+    fn measure_bscan(
+        &mut self,
+        fr: &mut StreamFrame,
+        scan: &B5Scan,
+        b: usize,
+        driver: &mut Driver,
+    ) -> Result<(), ExperimentError> {
+        let sample = self
+            .perception
+            .measure_bscan(scan, b, fr.corrupt.as_ref())?;
+        let acquired = scan
+            .t_bscan_s
+            .get(b)
+            .map_or(f64::NAN, |t| t + 0.5 * self.bscan_s);
+        fr.free_s = fr.free_s.max(acquired) + self.share_s;
+        fr.next = b + 1;
+        if let Some(sample) = sample {
+            driver.push_bscan(BscanArrival {
+                at_s: fr.free_s,
+                seq: scan.seq,
+                b,
+                sample,
+            });
+        }
+        Ok(())
+    }
+
+    /// A completed B5-scan: its measurement (unless a fault dropped it),
+    /// and its processing time.
+    fn scan(
+        &mut self,
+        scan: &B5Scan,
+        twin: &mut Twin,
+        faults: &mut Faults,
+        driver: &mut Driver,
+    ) -> Result<Option<(MeasuredScan, f64)>, ExperimentError> {
+        if !self.stream {
+            if faults.drop_scan(scan.t_start_s) {
+                return Ok(None);
+            }
+            let measured = self
+                .perception
+                .measure(scan, &mut |l| faults.wrong_scan(l))?;
+            let d_s = twin.draw_processing_s() + faults.latency_spike_s();
+            return Ok(Some((measured, d_s)));
+        }
+        match self.frame.take() {
+            Some(fr) if fr.seq == scan.seq && fr.dropped => Ok(None),
+            Some(mut fr) if fr.seq == scan.seq => {
+                for b in fr.next..self.n_bscans {
+                    self.measure_bscan(&mut fr, scan, b, driver)?;
+                }
+                let m = self.perception.finish(scan)?;
+                let d_s = twin.draw_processing_s() + fr.spike_s;
+                let measured = MeasuredScan {
+                    measurement: m,
+                    tampered: fr.corrupt.is_some(),
+                };
+                Ok(Some((measured, d_s)))
+            }
+            _ => Err(ExperimentError::Recording(format!(
+                "scan {} arrived without its B-scans streaming in",
+                scan.seq
+            ))),
+        }
+    }
+}
+
+/// Where the injection's tip has been.
+fn track_depth(outcome: &mut TrialOutcome, d: f64) {
+    outcome.min_relative_depth = outcome.min_relative_depth.min(d);
+    outcome.max_relative_depth = outcome.max_relative_depth.max(d);
+    if d < 0.0 {
+        outcome.vitreous = true;
+    }
+    if d > 1.0 {
+        outcome.rpe_violation = true;
+    }
+}
+
+/// One trial: a fresh eye, needle and robot.
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn run_trial(
+    cfg: &ExperimentConfig,
+    segmenters: &dyn SegmenterFactory,
+    trial: usize,
+    seed: u64,
+    max_len_s: f64,
+    out: &mut RunResult,
+    observer: &mut dyn LoopObserver,
+    progress: &mut dyn FnMut(f64),
+) -> Result<Option<TrialOutcome>, ExperimentError> {
+    let motion = trial_motion(cfg, seed, max_len_s)?;
+    let controller = make_controller(&cfg.controller, &motion, cfg.duration_s.max(max_len_s))?;
+    let segmenter = segmenters.make(&cfg.segmenter, seed)?;
+    let mut twin = Twin::new(&cfg.twin, motion, seed, segmenter.needs_pixels())
+        .map_err(|e| ExperimentError::Config(e.to_string()))?;
+    let g = *twin.geometry();
+    place_tip(cfg, &mut twin, seed);
+    let tool_axis = twin.tool_axis();
+    let insertion = make_insertion(cfg, tool_axis)?;
+    let lp = CommandLoop::new(&cfg.loop_config(), controller, insertion)?;
+    let perception = Perception::new(segmenter, &g, seed);
+    observer.trial_start(&TrialStart {
+        trial,
+        seed,
+        tool_axis: [tool_axis.0, tool_axis.1],
+    })?;
+    let mut faults = Faults::new(&cfg.faults, seed);
+    let mut scan = B5Scan::allocate(&g, true);
+    // Streaming: each B-scan takes its share of the B5-scan's mean
+    // processing time (twin timing) as soon as it is acquired.
+    let stream =
+        cfg.pipeline.stream_bscans && perception.streams() && lp.controller().uses_bscans();
+    let mut pipe = Pipeline {
+        perception,
+        stream,
+        bscan_s: cfg.twin.timing.bscan_s,
+        share_s: cfg.twin.timing.processing_s / g.n_bscans.max(1) as f64,
+        n_bscans: g.n_bscans,
+        a_scans: g.a_scans,
+        frame: None,
+        free_s: 0.0,
+    };
+    let mut driver = Driver::new(trial, lp);
+    let mut command = TipVelocity::ZERO;
+    let dt = mocomp_twin::DT_S;
+    let sample_every = ((cfg.output.sample_period_s / dt).round() as usize).max(1);
+    let n_steps = ((max_len_s + driver.command_loop().max_warmup_s()) / dt).round() as usize;
+    let mut t_engage = if driver.command_loop().phase() == Phase::Hold {
+        0.0
+    } else {
+        f64::INFINITY
+    };
+    let mut ref_distance = twin.truth().distance_um();
+    let mut pending_event: Option<(u64, Option<f64>)> = None;
+    let mut outcome = TrialOutcome::new(trial);
+    let progress_every = (n_steps / 200).max(1);
+    for k in 0..=n_steps {
+        let t = k as f64 * dt;
+        if k > 0 {
+            twin.advance_to(t);
+        }
+        // Streaming: each B-scan enters the pipeline once acquired.
+        while let Some((b, f)) = stream.then(|| twin.poll_bscan()).flatten() {
+            pipe.bscan(f, b, &mut faults, &mut driver)?;
+        }
+        // A completed B5-scan enters the pipeline (unless a fault drops it).
+        if twin.poll_scan(t, &mut scan)? {
+            if let Some((measured, d_s)) = pipe.scan(&scan, &mut twin, &mut faults, &mut driver)? {
+                observer.scan(trial, &scan)?;
+                let done = pipe.free_s.max(t) + d_s;
+                pipe.free_s = done;
+                driver.push_scan(ScanArrival {
+                    at_s: done,
+                    measured,
+                    t_start_s: scan.t_start_s,
+                    t_end_s: scan.t_end_s,
+                    received_s: t,
+                });
+            }
+        }
+        let mut plant = TwinPlant {
+            twin: &mut twin,
+            faults: &mut faults,
+        };
+        let step = driver.step(t, &mut plant, observer)?;
+        out.interventions
+            .extend(driver.take_interventions().map(|f| Intervention {
+                trial,
+                t_s: f.t_s,
+                reason: f.reason,
+            }));
+        // Compensation engaged: errors count from here.
+        if step.engaged {
+            t_engage = t;
+            ref_distance = twin.truth().distance_um();
+        }
+        for d in driver.delivered() {
+            let m = &d.arrival.measured.measurement;
+            if d.inserted {
+                outcome.inserted = true;
+                outcome.insertion_time_s = t;
+                ref_distance = twin.truth().distance_um();
+            }
+            pending_event = Some((m.seq, m.ilm_median_um));
+            out.scans.push(ScanEvent {
+                trial,
+                phase: d.phase,
+                m: *m,
+                t_start_s: d.arrival.t_start_s,
+                t_end_s: d.arrival.t_end_s,
+                t_processed_s: d.arrival.at_s,
+                command: d.command,
+            });
+        }
+        if let Some(v) = step.sent {
+            command = v;
+        }
+        let truth = twin.truth();
+        let end = driver.end_step(t, observer)?;
+        if end.stop {
+            twin.command(t, TipVelocity::ZERO).ok();
+            command = TipVelocity::ZERO;
+        }
+        outcome.aborted |= end.aborted;
+        if driver.command_loop().phase() == Phase::Inject {
+            track_depth(&mut outcome, truth.relative_depth());
+            if driver.end_injection(t, observer)? {
+                twin.command(t, TipVelocity::ZERO).ok();
+                command = TipVelocity::ZERO;
+            }
+        }
+        if k % sample_every == 0 {
+            let (seq, ilm) = pending_event
+                .take()
+                .map_or((None, None), |(s, i)| (Some(s), i));
+            let distance = truth.distance_um();
+            let sample = Sample {
+                trial,
+                t_s: t,
+                phase: driver.command_loop().phase(),
+                stage_z_um: truth.stage_z_um,
+                retina_z_um: truth.ilm_under_tip_um,
+                needle_tip_z_um: truth.tip_z_um,
+                distance_um: distance,
+                distance_error_um: distance - ref_distance,
+                relative_depth: truth.relative_depth(),
+                command_mm_per_s: command.vz_mm_per_s,
+                scan_seq: seq,
+                ilm_measured_um: ilm,
+            };
+            observer.sample(&sample)?;
+            out.samples.push(sample);
+        }
+        if k % progress_every == 0 {
+            progress(k as f64 / n_steps as f64);
+        }
+        let lp = driver.command_loop();
+        let phase = lp.phase();
+        let inject_over = t > lp.inject_start_s() + lp.inject_len_s() + 0.5;
+        if lp.is_injection() && phase == Phase::Done && inject_over {
+            break;
+        }
+        if phase == Phase::Done && !outcome.inserted {
+            break;
+        }
+        if phase == Phase::Hold && t >= t_engage + max_len_s - 1e-9 {
+            break;
+        }
+    }
+    let lp = driver.command_loop();
+    if let Some(s) = lp.supervisor() {
+        let m = out.supervisor_counts.get_or_insert_with(BTreeMap::new);
+        for (r, n) in s.counts() {
+            *m.entry(r.name().to_string()).or_insert(0) += n;
+        }
+    }
+    if lp.is_injection() {
+        outcome.success =
+            outcome.inserted && !outcome.aborted && !outcome.vitreous && !outcome.rpe_violation;
+        Ok(Some(outcome))
+    } else {
+        Ok(None)
+    }
+}

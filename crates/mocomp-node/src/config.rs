@@ -1,0 +1,238 @@
+//! The node's hardware settings: the OCT (`[oct]`), the robot (`[robot]`)
+//! and the node itself (`[node]`), plus how to reach ROS. The loop's own
+//! sections (task, controller, supervisor, segmenter, pipeline) come from
+//! an experiment config; nothing here is the twin's.
+
+use crate::NodeError;
+use mocomp_core::ScanGeometry;
+use mocomp_loop::FramerParams;
+use serde::{Deserialize, Serialize};
+
+/// The OCT as the node sees it on its image topic.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct OctConfig {
+    /// B-scan size and spacing (defaults: the authors' setup,
+    /// `../shared/reference/scan-geometry.md`).
+    pub geometry: ScanGeometry,
+    /// Nominal B5-scan period (s; the paper: updates every ~0.11 s).
+    /// Engagement's timing is derived from it.
+    pub scan_period_s: f64,
+    /// mono16 B-scans: shift right by this many bits to get 8-bit
+    /// intensities (8: full-range 16-bit data; 4: 12-bit data).
+    pub mono16_shift: u32,
+    /// Drop a partial B5-scan when consecutive B-scan stamps are further
+    /// apart than this (s).
+    pub max_bscan_gap_s: f64,
+    /// A stamp gap at least this long marks the start of a B5-scan frame
+    /// (s): B-scans follow each other every B-scan time (0.02 s), frames
+    /// after a fly-back.
+    pub min_frame_gap_s: f64,
+}
+
+impl Default for OctConfig {
+    fn default() -> Self {
+        OctConfig {
+            geometry: ScanGeometry::default(),
+            scan_period_s: 0.11,
+            mono16_shift: 8,
+            max_bscan_gap_s: 0.06,
+            min_frame_gap_s: 0.025,
+        }
+    }
+}
+
+/// The robot's frame and its pose stream.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct RobotConfig {
+    /// Robot z = z_sign x OCT depth (-1: the robot's +Z points away from
+    /// the eye; not verified on SHER 2.0).
+    pub z_sign: f64,
+    /// A pose older than this is no pose: the supervisor holds (s).
+    pub pose_timeout_s: f64,
+}
+
+impl Default for RobotConfig {
+    fn default() -> Self {
+        RobotConfig {
+            z_sign: -1.0,
+            pose_timeout_s: 0.3,
+        }
+    }
+}
+
+/// The node itself.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct NodeSection {
+    /// Node name.
+    pub name: String,
+    /// Prefix of the node's own state topics.
+    pub state_prefix: String,
+    /// A B-scan (streamed) or B5-scan (whole) older than this when it
+    /// could be used is stale and dropped (s).
+    pub stale_after_s: f64,
+    /// Stop after this long (s); `None`: until SIGINT/SIGTERM.
+    pub duration_s: Option<f64>,
+}
+
+impl Default for NodeSection {
+    fn default() -> Self {
+        NodeSection {
+            name: "/mocomp".into(),
+            state_prefix: "/mocomp".into(),
+            stale_after_s: 1.0,
+            duration_s: None,
+        }
+    }
+}
+
+/// How to reach ROS and which topics to use (both nodes).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct RosLink {
+    /// ROS master (`None`: $ROS_MASTER_URI, else http://localhost:11311/).
+    pub master_uri: Option<String>,
+    /// Address other nodes reach us at (`None`: $ROS_IP, $ROS_HOSTNAME,
+    /// 127.0.0.1).
+    pub ros_ip: Option<String>,
+    /// B-scan topic (`sensor_msgs/Image`, one B-scan per message).
+    pub image_topic: String,
+    /// The CRTK names and types: `servo_cv` (TwistStamped) for commands,
+    /// `measured_cp` (PoseStamped) for the pose.
+    pub crtk: bool,
+    /// Robot pose topic (`None`: /eye_robot/FrameEE, or measured_cp).
+    pub pose_topic: Option<String>,
+    /// Tip velocity topic (`None`: /eyerobot2/desiredTipVelocities, or
+    /// servo_cv).
+    pub velocity_topic: Option<String>,
+    /// Keep trying to reach the master this long (s).
+    pub connect_timeout_s: f64,
+}
+
+impl Default for RosLink {
+    fn default() -> Self {
+        RosLink {
+            master_uri: None,
+            ros_ip: None,
+            image_topic: "oct_b_scan".into(),
+            crtk: false,
+            pose_topic: None,
+            velocity_topic: None,
+            connect_timeout_s: 30.0,
+        }
+    }
+}
+
+impl RosLink {
+    pub fn master(&self) -> String {
+        self.master_uri
+            .clone()
+            .or_else(|| std::env::var("ROS_MASTER_URI").ok())
+            .unwrap_or_else(|| "http://localhost:11311/".into())
+    }
+    pub fn host(&self) -> String {
+        self.ros_ip
+            .clone()
+            .or_else(|| std::env::var("ROS_IP").ok())
+            .or_else(|| std::env::var("ROS_HOSTNAME").ok())
+            .unwrap_or_else(|| "127.0.0.1".into())
+    }
+    pub fn pose_topic(&self) -> String {
+        self.pose_topic.clone().unwrap_or_else(|| {
+            if self.crtk {
+                "measured_cp".into()
+            } else {
+                "/eye_robot/FrameEE".into()
+            }
+        })
+    }
+    pub fn velocity_topic(&self) -> String {
+        self.velocity_topic.clone().unwrap_or_else(|| {
+            if self.crtk {
+                "servo_cv".into()
+            } else {
+                "/eyerobot2/desiredTipVelocities".into()
+            }
+        })
+    }
+    pub fn validate(&self) -> Result<(), NodeError> {
+        if !(self.connect_timeout_s.is_finite() && self.connect_timeout_s >= 0.0) {
+            return Err(NodeError::Config(
+                "--connect-timeout must be a non-negative number of seconds".into(),
+            ));
+        }
+        Ok(())
+    }
+}
+
+/// Everything `mocomp node` runs with besides the loop's sections.
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct NodeConfig {
+    pub oct: OctConfig,
+    pub robot: RobotConfig,
+    pub node: NodeSection,
+    pub ros: RosLink,
+}
+
+impl NodeConfig {
+    /// Parses the hardware sections from TOML (unknown keys are errors).
+    pub fn from_toml(text: &str) -> Result<Self, NodeError> {
+        toml_like(text)
+    }
+
+    /// Checks every value; the message names it.
+    pub fn validate(&self) -> Result<(), NodeError> {
+        self.ros.validate()?;
+        let bad = |m: String| Err(NodeError::Config(m));
+        if self.robot.z_sign != 1.0 && self.robot.z_sign != -1.0 {
+            return bad(format!(
+                "--z-sign must be 1 or -1, got {}",
+                self.robot.z_sign
+            ));
+        }
+        if self.oct.mono16_shift > 15 {
+            return bad("--mono16-shift must be 0..=15".into());
+        }
+        for (name, v) in [
+            ("--max-bscan-gap", self.oct.max_bscan_gap_s),
+            ("--min-frame-gap", self.oct.min_frame_gap_s),
+            ("--stale-after", self.node.stale_after_s),
+            ("--pose-timeout", self.robot.pose_timeout_s),
+            ("oct.scan_period_s", self.oct.scan_period_s),
+        ] {
+            if !(v.is_finite() && v > 0.0) {
+                return bad(format!("{name} must be a positive number of seconds"));
+            }
+        }
+        if let Some(d) = self.node.duration_s {
+            if !(d.is_finite() && d > 0.0) {
+                return bad("--duration must be a positive number of seconds".into());
+            }
+        }
+        self.oct
+            .geometry
+            .validate()
+            .map_err(|e| NodeError::Config(format!("oct.geometry: {e}")))
+    }
+
+    /// How the node groups its B-scan stream.
+    pub fn framer(&self, stream: bool) -> FramerParams {
+        FramerParams {
+            n_bscans: self.oct.geometry.n_bscans,
+            max_bscan_gap_s: self.oct.max_bscan_gap_s,
+            min_frame_gap_s: self.oct.min_frame_gap_s,
+            stale_after_s: self.node.stale_after_s,
+            stream,
+        }
+    }
+}
+
+fn toml_like(text: &str) -> Result<NodeConfig, NodeError> {
+    let cfg: NodeConfig = toml::from_str(text)
+        .map_err(|e| NodeError::Config(format!("malformed node config: {e}")))?;
+    cfg.validate()?;
+    Ok(cfg)
+}
