@@ -117,29 +117,7 @@ pub fn run(
         }
         table.push('\n');
     }
-    // Per-seed ratio of max errors against the first controller.
-    let mut ratios = Map::new();
-    if names.len() > 1 {
-        for k in 1..names.len() {
-            let r: Vec<f64> = per[k]
-                .iter()
-                .zip(&per[0])
-                .map(|(a, b)| a.max_abs_error_um / b.max_abs_error_um.max(1e-9))
-                .collect();
-            let worst = r.iter().copied().fold(0.0f64, f64::max);
-            table.push_str(&format!(
-                "max-error ratio {} / {} per seed: worst {:.3}, mean {:.3}\n",
-                names[k],
-                names[0],
-                worst,
-                mean_sd(&r).0
-            ));
-            ratios.insert(
-                format!("{}_over_{}", names[k], names[0]),
-                json!({"per_seed": r, "worst": worst}),
-            );
-        }
-    }
+    let ratios = ratio_lines(&names, &per, &mut table);
     for (k, name) in names.iter().enumerate() {
         json_ctrl.insert(
             name.to_string(),
@@ -165,6 +143,34 @@ pub fn run(
         out.display()
     );
     Ok(())
+}
+
+/// Per-seed ratio of max errors against the first controller: a line of
+/// `table` per other controller, and the JSON of them.
+fn ratio_lines(names: &[&str], per: &[Vec<Metrics>], table: &mut String) -> Map<String, Value> {
+    let mut ratios = Map::new();
+    if names.len() > 1 {
+        for k in 1..names.len() {
+            let r: Vec<f64> = per[k]
+                .iter()
+                .zip(&per[0])
+                .map(|(a, b)| a.max_abs_error_um / b.max_abs_error_um.max(1e-9))
+                .collect();
+            let worst = r.iter().copied().fold(0.0f64, f64::max);
+            table.push_str(&format!(
+                "max-error ratio {} / {} per seed: worst {:.3}, mean {:.3}\n",
+                names[k],
+                names[0],
+                worst,
+                mean_sd(&r).0
+            ));
+            ratios.insert(
+                format!("{}_over_{}", names[k], names[0]),
+                json!({"per_seed": r, "worst": worst}),
+            );
+        }
+    }
+    ratios
 }
 
 /// Needle tip of each controller over the retina, and their errors (first

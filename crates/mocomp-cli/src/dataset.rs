@@ -124,7 +124,7 @@ pub fn labels_from_annotation(json: &str, source: &str) -> Result<LabelMap> {
 
 /// Image/annotation pairs of a dataset in the authors' layout.
 pub fn find_pairs(root: &Path) -> Result<Vec<(PathBuf, PathBuf)>> {
-    let mut sessions: Vec<PathBuf> = std::fs::read_dir(root)
+    let mut recordings: Vec<PathBuf> = std::fs::read_dir(root)
         .map_err(|e| {
             user(format!(
                 "cannot read dataset folder {}: {e}",
@@ -135,11 +135,11 @@ pub fn find_pairs(root: &Path) -> Result<Vec<(PathBuf, PathBuf)>> {
         .filter(|p| p.join("ann").is_dir())
         .collect();
     if root.join("ann").is_dir() {
-        sessions.push(root.to_path_buf());
+        recordings.push(root.to_path_buf());
     }
-    sessions.sort();
+    recordings.sort();
     let mut out = Vec::new();
-    for s in &sessions {
+    for s in &recordings {
         let mut anns: Vec<PathBuf> = std::fs::read_dir(s.join("ann"))
             .with_context(|| format!("cannot read {}", s.join("ann").display()))?
             .filter_map(|e| e.ok().map(|e| e.path()))

@@ -9,6 +9,7 @@ mod dataset;
 mod eval;
 mod figures;
 mod replay;
+mod report;
 mod ros_args;
 mod segment;
 #[cfg(feature = "unet")]
@@ -250,6 +251,29 @@ enum Cmd {
         #[arg(long)]
         quiet: bool,
     },
+    /// Run the standard comparisons (every hold preset, the injections, the
+    /// fault campaign; both controllers on the same seeds) and write the
+    /// results page (docs/results.md).
+    Report {
+        /// Seeds per preset and controller.
+        #[arg(long, default_value_t = 20)]
+        seeds: u64,
+        /// First seed.
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        /// Presets (comma-separated; default: the standard set).
+        #[arg(long, value_delimiter = ',')]
+        presets: Vec<String>,
+        /// Injections per run of an injection preset (default: the preset's).
+        #[arg(long)]
+        trials: Option<usize>,
+        /// The page to write.
+        #[arg(long, default_value = "docs/results.md")]
+        out: PathBuf,
+        /// Hide the progress bars.
+        #[arg(long)]
+        quiet: bool,
+    },
     /// Reproduce the paper's outcomes with the paper's controller over many
     /// seeds and write the credibility table (docs/credibility.md).
     Credibility {
@@ -366,22 +390,7 @@ fn dispatch(cli: Cli) -> Result<()> {
             trials,
             out,
             quiet,
-        } => {
-            if seeds == 0 || controllers.is_empty() {
-                return Err(user(
-                    "--seeds must be at least 1 and --controllers must name one",
-                ));
-            }
-            let mut cfg = exp.load()?;
-            if let Some(n) = trials {
-                match &mut cfg.task {
-                    mocomp_experiment::TaskConfig::Injection { trials, .. } => *trials = n,
-                    _ => return Err(user("--trials applies to injection experiments only")),
-                }
-            }
-            cfg.validate().map_err(user)?;
-            compare::run(&cfg, seeds, &controllers, &out, quiet)
-        }
+        } => compare(&exp, seeds, &controllers, trials, &out, quiet),
         Cmd::Segment {
             inputs,
             seg,
@@ -419,6 +428,14 @@ fn dispatch(cli: Cli) -> Result<()> {
             let cfg = segmenter_config(&seg, SegmenterConfig::Classical)?;
             eval::run(&cfg, scenes, seed, out.as_deref(), overlays)
         }
+        Cmd::Report {
+            seeds,
+            seed,
+            presets,
+            trials,
+            out,
+            quiet,
+        } => report(seeds, seed, presets, trials, &out, quiet),
         Cmd::Credibility { seeds, seg, out } => {
             if seeds == 0 {
                 return Err(user("--seeds must be at least 1"));
@@ -427,6 +444,63 @@ fn dispatch(cli: Cli) -> Result<()> {
             credibility::run(seeds, seg, &out)
         }
     }
+}
+
+/// `mocomp compare`.
+fn compare(
+    exp: &Overrides,
+    seeds: u64,
+    controllers: &[CtrlArg],
+    trials: Option<usize>,
+    out: &Path,
+    quiet: bool,
+) -> Result<()> {
+    if seeds == 0 || controllers.is_empty() {
+        return Err(user(
+            "--seeds must be at least 1 and --controllers must name one",
+        ));
+    }
+    let mut cfg = exp.load()?;
+    if let Some(n) = trials {
+        match &mut cfg.task {
+            mocomp_experiment::TaskConfig::Injection { trials, .. } => *trials = n,
+            _ => return Err(user("--trials applies to injection experiments only")),
+        }
+    }
+    cfg.validate().map_err(user)?;
+    compare::run(&cfg, seeds, controllers, out, quiet)
+}
+
+/// `mocomp report`.
+fn report(
+    seeds: u64,
+    seed: u64,
+    presets: Vec<String>,
+    trials: Option<usize>,
+    out: &Path,
+    quiet: bool,
+) -> Result<()> {
+    if seeds == 0 || trials == Some(0) {
+        return Err(user("--seeds and --trials must be at least 1"));
+    }
+    let presets: Vec<String> = if presets.is_empty() {
+        report::STANDARD.iter().map(|s| s.to_string()).collect()
+    } else {
+        presets
+    };
+    let command = std::iter::once("mocomp".to_string())
+        .chain(std::env::args().skip(1))
+        .collect::<Vec<_>>()
+        .join(" ");
+    report::run(&report::ReportArgs {
+        presets: &presets,
+        first_seed: seed,
+        seeds,
+        trials,
+        out,
+        quiet,
+        command,
+    })
 }
 
 /// The segmenter `opts` selects, starting from `current` (the config's).

@@ -3,6 +3,7 @@
 //! early stopping; writes safetensors (MONAI key names) + a model card.
 
 use anyhow::{Context, Result};
+use mocomp_core::{BScan, LabelMap};
 use mocomp_experiment::scenes::{render_scene, TRAIN_SEED_BASE};
 use mocomp_twin::TwinSpec;
 use mocomp_unet::{InferenceMode, ModelCard, TrainConfig, Trainer, UnetConfig};
@@ -33,43 +34,13 @@ fn twin_pool(
     Ok(out)
 }
 
-pub fn run(a: &TrainArgs, command: &str) -> Result<()> {
-    let arch = UnetConfig::preset(&a.arch).map_err(user)?;
-    if !(0.0..=1.0).contains(&a.full_crops) {
-        return Err(user("--full-crops must be a fraction in 0..1"));
-    }
-    if a.full_crop_cols == 0 || !a.full_crop_cols.is_multiple_of(32) || a.full_crop_batch == 0 {
-        return Err(user(
-            "--full-crop-cols must be a positive multiple of 32 and --full-crop-batch at least 1",
-        ));
-    }
-    if a.batch == 0 || a.scenes == 0 || a.val_scenes == 0 {
-        return Err(user(
-            "--batch, --scenes and --val-scenes must be at least 1",
-        ));
-    }
-    let cfg = TrainConfig {
-        architecture: arch.clone(),
-        seed: a.seed,
-        epochs: a.epochs,
-        steps_per_epoch: a.steps,
-        learning_rate: a.lr,
-        dice_weight: 1.0,
-        patience: a.patience,
-    };
-    cfg.validate().map_err(user)?;
-    let InferenceMode::Realtime {
-        band_rows: band,
-        rows_above,
-        decimate: dec,
-        ..
-    } = InferenceMode::REALTIME
-    else {
-        return Err(anyhow::anyhow!("the real-time mode has no band"));
-    };
-    let cols = 1000usize.div_ceil(dec).div_ceil(32) * 32;
+/// The training and validation pools (twin scenes, or labelled scans from
+/// `--data`) and their description for the model card.
+type Pools = (Vec<(BScan, LabelMap)>, Vec<(BScan, LabelMap)>, String);
+
+fn training_pools(a: &TrainArgs, band: usize, cols: usize, dec: usize) -> Result<Pools> {
     let pb = crate::progress_bar(false, "rendering training scenes");
-    let (train, val, desc) = match &a.data {
+    let pools = match &a.data {
         None => {
             pb.set_length((a.scenes + a.val_scenes) as u64);
             let train = twin_pool(TRAIN_SEED_BASE, a.scenes, &pb)?;
@@ -117,6 +88,72 @@ pub fn run(a: &TrainArgs, command: &str) -> Result<()> {
         }
     };
     pb.finish_and_clear();
+    Ok(pools)
+}
+
+/// A fresh trainer, or one resumed from `--checkpoint`.
+fn make_trainer(a: &TrainArgs, cfg: &TrainConfig, arch: &UnetConfig) -> Result<Trainer> {
+    Ok(if a.resume {
+        let t = Trainer::resume(&a.checkpoint).map_err(user)?;
+        if &t.state.config.architecture != arch {
+            return Err(user(format!(
+                "checkpoint {} is a different architecture",
+                a.checkpoint.display()
+            )));
+        }
+        println!(
+            "resuming {} after epoch {}",
+            a.checkpoint.display(),
+            t.state.epochs_done
+        );
+        let mut t = t;
+        t.state.config.epochs = a.epochs;
+        t
+    } else {
+        let init = match &a.init {
+            Some(p) => Some(mocomp_unet::read_state_dict(p).map_err(user)?),
+            None => None,
+        };
+        Trainer::new(cfg.clone(), init).map_err(user)?
+    })
+}
+
+pub fn run(a: &TrainArgs, command: &str) -> Result<()> {
+    let arch = UnetConfig::preset(&a.arch).map_err(user)?;
+    if !(0.0..=1.0).contains(&a.full_crops) {
+        return Err(user("--full-crops must be a fraction in 0..1"));
+    }
+    if a.full_crop_cols == 0 || !a.full_crop_cols.is_multiple_of(32) || a.full_crop_batch == 0 {
+        return Err(user(
+            "--full-crop-cols must be a positive multiple of 32 and --full-crop-batch at least 1",
+        ));
+    }
+    if a.batch == 0 || a.scenes == 0 || a.val_scenes == 0 {
+        return Err(user(
+            "--batch, --scenes and --val-scenes must be at least 1",
+        ));
+    }
+    let cfg = TrainConfig {
+        architecture: arch.clone(),
+        seed: a.seed,
+        epochs: a.epochs,
+        steps_per_epoch: a.steps,
+        learning_rate: a.lr,
+        dice_weight: 1.0,
+        patience: a.patience,
+    };
+    cfg.validate().map_err(user)?;
+    let InferenceMode::Realtime {
+        band_rows: band,
+        rows_above,
+        decimate: dec,
+        ..
+    } = InferenceMode::REALTIME
+    else {
+        return Err(anyhow::anyhow!("the real-time mode has no band"));
+    };
+    let cols = 1000usize.div_ceil(dec).div_ceil(32) * 32;
+    let (train, val, desc) = training_pools(a, band, cols, dec)?;
     // Whole-height crops: the shortest scan's rows, a multiple of the
     // strides' product.
     let full_rows = train.iter().map(|(b, _)| b.rows()).min().unwrap_or(0) / 32 * 32;
@@ -138,29 +175,7 @@ pub fn run(a: &TrainArgs, command: &str) -> Result<()> {
         seed: a.seed,
         desc,
     };
-    let mut trainer = if a.resume {
-        let t = Trainer::resume(&a.checkpoint).map_err(user)?;
-        if t.state.config.architecture != arch {
-            return Err(user(format!(
-                "checkpoint {} is a different architecture",
-                a.checkpoint.display()
-            )));
-        }
-        println!(
-            "resuming {} after epoch {}",
-            a.checkpoint.display(),
-            t.state.epochs_done
-        );
-        let mut t = t;
-        t.state.config.epochs = a.epochs;
-        t
-    } else {
-        let init = match &a.init {
-            Some(p) => Some(mocomp_unet::read_state_dict(p).map_err(user)?),
-            None => None,
-        };
-        Trainer::new(cfg.clone(), init).map_err(user)?
-    };
+    let mut trainer = make_trainer(a, &cfg, &arch)?;
     let total = (a.epochs * a.steps) as u64;
     let pb = indicatif::ProgressBar::new(total);
     pb.set_style(

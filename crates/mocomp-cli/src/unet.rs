@@ -82,10 +82,9 @@ mod imp {
             let (path, ucfg) = resolve(model.as_deref(), arch.as_deref())?;
             let key = (path.clone(), format!("{ucfg:?}"));
             let net = {
-                let mut cache = self
-                    .cache
-                    .lock()
-                    .map_err(|_| ExperimentError::Runtime("model cache poisoned".into()))?;
+                let mut cache = self.cache.lock().map_err(|_| {
+                    ExperimentError::SegmenterSetup("the model cache is poisoned".into())
+                })?;
                 match cache.get(&key) {
                     Some((n, _)) => n.clone(),
                     None => {

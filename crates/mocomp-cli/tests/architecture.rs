@@ -11,11 +11,21 @@ fn workspace_deps() -> BTreeMap<String, BTreeSet<String>> {
     let cargo = std::env::var("CARGO").unwrap_or_else(|_| "cargo".into());
     let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("../..");
     let out = std::process::Command::new(cargo)
-        .args(["metadata", "--format-version", "1", "--no-deps", "--offline"])
+        .args([
+            "metadata",
+            "--format-version",
+            "1",
+            "--no-deps",
+            "--offline",
+        ])
         .current_dir(&root)
         .output()
         .expect("cargo metadata runs");
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     let meta: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
     let mut deps = BTreeMap::new();
     for p in meta["packages"].as_array().unwrap() {
@@ -90,12 +100,20 @@ fn dependencies_point_downward() {
         "mocomp-control",
         "mocomp-loop",
     ] {
-        assert!(deps[krate].contains("thiserror"), "{krate}: {:?}", deps[krate]);
+        assert!(
+            deps[krate].contains("thiserror"),
+            "{krate}: {:?}",
+            deps[krate]
+        );
         none_of(&deps, krate, &io);
     }
     only(&deps, "mocomp-core", &[]);
     only(&deps, "mocomp-perception", &["mocomp-core"]);
-    only(&deps, "mocomp-control", &["mocomp-core", "mocomp-perception"]);
+    only(
+        &deps,
+        "mocomp-control",
+        &["mocomp-core", "mocomp-perception"],
+    );
     // The loop: perception and control, nothing of where inputs come from.
     only(
         &deps,
@@ -128,7 +146,11 @@ fn dependencies_point_downward() {
         &["mocomp-core", "mocomp-loop", "mocomp-ros"],
     );
     // The ROS adapters: everything but the CLI and the network.
-    none_of(&deps, "mocomp-node", &["mocomp-cli", "mocomp-unet", "burn", "anyhow"]);
+    none_of(
+        &deps,
+        "mocomp-node",
+        &["mocomp-cli", "mocomp-unet", "burn", "anyhow"],
+    );
     // The network reads weights and segments; nothing of control or runs.
     only(&deps, "mocomp-unet", &["mocomp-core", "mocomp-perception"]);
     // anyhow only in the binary.
@@ -214,12 +236,7 @@ fn no_import_cycle_between_files() {
                 let rest = &code[i + "crate::".len()..];
                 // `crate::a::..` or `crate::{a::.., b, ..}`.
                 let names: Vec<&str> = match rest.strip_prefix('{') {
-                    Some(list) => list
-                        .split('}')
-                        .next()
-                        .unwrap_or("")
-                        .split(',')
-                        .collect(),
+                    Some(list) => list.split('}').next().unwrap_or("").split(',').collect(),
                     None => vec![rest],
                 };
                 for n in names {

@@ -289,9 +289,9 @@ fn close_the_loop(name: &str, streams: bool) {
     );
     // Twice the in-process RMS plus 0.5 um: the loop over ROS has a floor
     // of ~0.6 um RMS here (transport jitter, its own engagement instant),
-    // while the in-process loop has improved to ~0.33 um since this check
-    // was written; a plain ratio of 2 failed in 3 of 7 runs in session 17,
-    // with whole B5-scans as with streamed B-scans (ratios 1.74-2.12).
+    // against ~0.33 um in process; a plain ratio of 2 failed in 3 of 7
+    // runs, with whole B5-scans as with streamed B-scans (ratios
+    // 1.74-2.12).
     assert!(
         rms_ros <= 2.0 * rms_in + 0.5,
         "RMS {rms_ros} vs {rms_in} in process"

@@ -49,13 +49,7 @@ pub fn run_observed(
         supervisor_counts: None,
         metrics: empty_metrics(cfg),
     };
-    let mut errors: Vec<f64> = Vec::new();
-    let mut drifts: Vec<f64> = Vec::new();
-    let mut lags: Vec<(f64, f64)> = Vec::new();
-    let mut periods: Vec<f64> = Vec::new();
-    let mut periods_p95: Vec<f64> = Vec::new();
-    let mut period_max = 0.0f64;
-    let mut simulated_s = 0.0f64;
+    let mut acc = Figures::default();
     for trial in 0..n_trials {
         let seed = if n_trials == 1 {
             cfg.seed
@@ -74,10 +68,42 @@ pub fn run_observed(
             observer,
             &mut |f| progress((trial as f64 + f) / n_trials as f64),
         )?;
-        // Errors of this trial.
+        acc.add_trial(cfg, &out, first_sample, first_scan);
+        if let Some(r) = res {
+            out.trials.push(r);
+        }
+    }
+    acc.write(cfg, &mut out);
+    progress(1.0);
+    Ok(out)
+}
+
+/// The figures of a run, gathered trial by trial.
+#[derive(Default)]
+struct Figures {
+    errors: Vec<f64>,
+    drifts: Vec<f64>,
+    /// (phase lag s, tracking gain) per trial.
+    lags: Vec<(f64, f64)>,
+    periods: Vec<f64>,
+    periods_p95: Vec<f64>,
+    period_max: f64,
+    simulated_s: f64,
+}
+
+impl Figures {
+    /// The trial whose samples and scans start at `first_sample` and
+    /// `first_scan` of `out`.
+    fn add_trial(
+        &mut self,
+        cfg: &ExperimentConfig,
+        out: &RunResult,
+        first_sample: usize,
+        first_scan: usize,
+    ) {
         let samples = &out.samples[first_sample..];
         if let (Some(a), Some(b)) = (samples.first(), samples.last()) {
-            simulated_s += b.t_s - a.t_s;
+            self.simulated_s += b.t_s - a.t_s;
         }
         let window: Vec<&Sample> = match cfg.task {
             TaskConfig::HoldDistance { .. } => {
@@ -88,7 +114,8 @@ pub fn run_observed(
                 .filter(|s| s.phase == Phase::Inject)
                 .collect(),
         };
-        errors.extend(window.iter().map(|s| s.distance_error_um));
+        self.errors
+            .extend(window.iter().map(|s| s.distance_error_um));
         if let Some(last) = window.last() {
             let tail_s = if matches!(cfg.task, TaskConfig::HoldDistance { .. }) {
                 10.0
@@ -100,11 +127,13 @@ pub fn run_observed(
                 .filter(|s| s.t_s >= last.t_s - tail_s)
                 .map(|s| s.distance_error_um)
                 .collect();
-            drifts.push(tail.iter().sum::<f64>() / tail.len().max(1) as f64);
+            self.drifts
+                .push(tail.iter().sum::<f64>() / tail.len().max(1) as f64);
             let lead: Vec<f64> = window.iter().map(|s| s.retina_z_um).collect();
             let foll: Vec<f64> = window.iter().map(|s| s.needle_tip_z_um).collect();
             if window.len() > 100 {
-                lags.push(lag_and_gain(&lead, &foll, cfg.output.sample_period_s, 1.0));
+                self.lags
+                    .push(lag_and_gain(&lead, &foll, cfg.output.sample_period_s, 1.0));
             }
         }
         let times: Vec<f64> = out.scans[first_scan..]
@@ -112,52 +141,51 @@ pub fn run_observed(
             .map(|s| s.t_processed_s)
             .collect();
         let (pm, pp, px) = period_stats(&times);
-        periods.push(pm);
-        periods_p95.push(pp);
-        period_max = period_max.max(px);
-        if let Some(r) = res {
-            out.trials.push(r);
+        self.periods.push(pm);
+        self.periods_p95.push(pp);
+        self.period_max = self.period_max.max(px);
+    }
+
+    /// The run's metrics into `out`.
+    fn write(&self, cfg: &ExperimentConfig, out: &mut RunResult) {
+        let mean = |v: &[f64]| {
+            if v.is_empty() {
+                0.0
+            } else {
+                v.iter().sum::<f64>() / v.len() as f64
+            }
+        };
+        let (max_abs, rms) = max_and_rms(&self.errors);
+        let m = &mut out.metrics;
+        m.max_abs_error_um = round6(max_abs);
+        m.rms_error_um = round6(rms);
+        m.drift_um = round6(mean(&self.drifts));
+        m.phase_lag_s = round6(mean(&self.lags.iter().map(|l| l.0).collect::<Vec<_>>()));
+        m.tracking_gain = round6(mean(&self.lags.iter().map(|l| l.1).collect::<Vec<_>>()));
+        m.scan_period_mean_s = round6(mean(&self.periods));
+        m.scan_period_p95_s = round6(mean(&self.periods_p95));
+        m.scan_period_max_s = round6(self.period_max);
+        m.scans = out.scans.len();
+        m.scans_without_ilm = out
+            .scans
+            .iter()
+            .filter(|s| s.m.ilm_median_um.is_none())
+            .count();
+        m.simulated_s = round6(self.simulated_s);
+        if let TaskConfig::Injection { .. } = cfg.task {
+            let t = &out.trials;
+            m.injections = Some(t.len());
+            m.successes = Some(t.iter().filter(|r| r.success).count());
+            m.vitreous_injections = Some(t.iter().filter(|r| r.vitreous).count());
+            m.rpe_violations = Some(t.iter().filter(|r| r.rpe_violation).count());
+            m.insertion_failures = Some(t.iter().filter(|r| !r.inserted).count());
+            m.aborted_injections = Some(t.iter().filter(|r| r.aborted).count());
+        }
+        if let Some(c) = &out.supervisor_counts {
+            m.supervisor_interventions = Some(c.values().sum());
+            m.supervisor_by_reason = Some(c.clone());
         }
     }
-    let mean = |v: &[f64]| {
-        if v.is_empty() {
-            0.0
-        } else {
-            v.iter().sum::<f64>() / v.len() as f64
-        }
-    };
-    let (max_abs, rms) = max_and_rms(&errors);
-    let m = &mut out.metrics;
-    m.max_abs_error_um = round6(max_abs);
-    m.rms_error_um = round6(rms);
-    m.drift_um = round6(mean(&drifts));
-    m.phase_lag_s = round6(mean(&lags.iter().map(|l| l.0).collect::<Vec<_>>()));
-    m.tracking_gain = round6(mean(&lags.iter().map(|l| l.1).collect::<Vec<_>>()));
-    m.scan_period_mean_s = round6(mean(&periods));
-    m.scan_period_p95_s = round6(mean(&periods_p95));
-    m.scan_period_max_s = round6(period_max);
-    m.scans = out.scans.len();
-    m.scans_without_ilm = out
-        .scans
-        .iter()
-        .filter(|s| s.m.ilm_median_um.is_none())
-        .count();
-    m.simulated_s = round6(simulated_s);
-    if let TaskConfig::Injection { .. } = cfg.task {
-        let t = &out.trials;
-        m.injections = Some(t.len());
-        m.successes = Some(t.iter().filter(|r| r.success).count());
-        m.vitreous_injections = Some(t.iter().filter(|r| r.vitreous).count());
-        m.rpe_violations = Some(t.iter().filter(|r| r.rpe_violation).count());
-        m.insertion_failures = Some(t.iter().filter(|r| !r.inserted).count());
-        m.aborted_injections = Some(t.iter().filter(|r| r.aborted).count());
-    }
-    if let Some(c) = &out.supervisor_counts {
-        m.supervisor_interventions = Some(c.values().sum());
-        m.supervisor_by_reason = Some(c.clone());
-    }
-    progress(1.0);
-    Ok(out)
 }
 
 /// Rounds to 6 decimals so that JSON stays short and stable.

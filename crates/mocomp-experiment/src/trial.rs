@@ -17,7 +17,7 @@ use mocomp_loop::{
     Plant, Sample, ScanArrival, TrialStart,
 };
 use mocomp_perception::Corruption;
-use mocomp_twin::Twin;
+use mocomp_twin::{Twin, TwinTruth};
 use std::collections::BTreeMap;
 
 /// The twin as the loop's robot, with the command and encoder faults.
@@ -196,112 +196,150 @@ fn track_depth(outcome: &mut TrialOutcome, d: f64) {
     }
 }
 
-/// One trial: a fresh eye, needle and robot.
-#[allow(clippy::too_many_arguments)]
-pub(crate) fn run_trial(
-    cfg: &ExperimentConfig,
-    segmenters: &dyn SegmenterFactory,
+/// One trial under way: the twin, its faults, the simulated pipeline and
+/// the loop's driver, with the trial's bookkeeping.
+struct TwinTrial {
     trial: usize,
-    seed: u64,
-    max_len_s: f64,
-    out: &mut RunResult,
-    observer: &mut dyn LoopObserver,
-    progress: &mut dyn FnMut(f64),
-) -> Result<Option<TrialOutcome>, ExperimentError> {
-    let motion = trial_motion(cfg, seed, max_len_s)?;
-    let controller = make_controller(&cfg.controller, &motion, cfg.duration_s.max(max_len_s))?;
-    let segmenter = segmenters.make(&cfg.segmenter, seed)?;
-    let mut twin = Twin::new(&cfg.twin, motion, seed, segmenter.needs_pixels())
-        .map_err(|e| ExperimentError::Config(e.to_string()))?;
-    let g = *twin.geometry();
-    place_tip(cfg, &mut twin, seed);
-    let tool_axis = twin.tool_axis();
-    let insertion = make_insertion(cfg, tool_axis)?;
-    let lp = CommandLoop::new(&cfg.loop_config(), controller, insertion)?;
-    let perception = Perception::new(segmenter, &g, seed);
-    observer.trial_start(&TrialStart {
-        trial,
-        seed,
-        tool_axis: [tool_axis.0, tool_axis.1],
-    })?;
-    let mut faults = Faults::new(&cfg.faults, seed);
-    let mut scan = B5Scan::allocate(&g, true);
-    // Streaming: each B-scan takes its share of the B5-scan's mean
-    // processing time (twin timing) as soon as it is acquired.
-    let stream =
-        cfg.pipeline.stream_bscans && perception.streams() && lp.controller().uses_bscans();
-    let mut pipe = Pipeline {
-        perception,
-        stream,
-        bscan_s: cfg.twin.timing.bscan_s,
-        share_s: cfg.twin.timing.processing_s / g.n_bscans.max(1) as f64,
-        n_bscans: g.n_bscans,
-        a_scans: g.a_scans,
-        frame: None,
-        free_s: 0.0,
-    };
-    let mut driver = Driver::new(trial, lp);
-    let mut command = TipVelocity::ZERO;
-    let dt = mocomp_twin::DT_S;
-    let sample_every = ((cfg.output.sample_period_s / dt).round() as usize).max(1);
-    let n_steps = ((max_len_s + driver.command_loop().max_warmup_s()) / dt).round() as usize;
-    let mut t_engage = if driver.command_loop().phase() == Phase::Hold {
-        0.0
-    } else {
-        f64::INFINITY
-    };
-    let mut ref_distance = twin.truth().distance_um();
-    let mut pending_event: Option<(u64, Option<f64>)> = None;
-    let mut outcome = TrialOutcome::new(trial);
-    let progress_every = (n_steps / 200).max(1);
-    for k in 0..=n_steps {
-        let t = k as f64 * dt;
-        if k > 0 {
-            twin.advance_to(t);
-        }
+    twin: Twin,
+    faults: Faults,
+    pipe: Pipeline,
+    driver: Driver,
+    scan: B5Scan,
+    /// The Z command in force.
+    command: TipVelocity,
+    t_engage: f64,
+    /// The distance errors count from (engagement, or the injection's start).
+    ref_distance: f64,
+    /// The last scan acted on since the last sample: its seq and median ILM.
+    pending_event: Option<(u64, Option<f64>)>,
+    outcome: TrialOutcome,
+}
+
+impl TwinTrial {
+    /// A fresh eye, needle and robot for trial `trial` of `cfg`.
+    fn new(
+        cfg: &ExperimentConfig,
+        segmenters: &dyn SegmenterFactory,
+        trial: usize,
+        seed: u64,
+        max_len_s: f64,
+        observer: &mut dyn LoopObserver,
+    ) -> Result<Self, ExperimentError> {
+        let motion = trial_motion(cfg, seed, max_len_s)?;
+        let controller = make_controller(&cfg.controller, &motion, cfg.duration_s.max(max_len_s))?;
+        let segmenter = segmenters.make(&cfg.segmenter, seed)?;
+        let mut twin = Twin::new(&cfg.twin, motion, seed, segmenter.needs_pixels())
+            .map_err(|e| ExperimentError::Config(e.to_string()))?;
+        let g = *twin.geometry();
+        place_tip(cfg, &mut twin, seed);
+        let tool_axis = twin.tool_axis();
+        let insertion = make_insertion(cfg, tool_axis)?;
+        let lp = CommandLoop::new(&cfg.loop_config(), controller, insertion)?;
+        let perception = Perception::new(segmenter, &g, seed);
+        observer.trial_start(&TrialStart {
+            trial,
+            seed,
+            tool_axis: [tool_axis.0, tool_axis.1],
+        })?;
+        // Streaming: each B-scan takes its share of the B5-scan's mean
+        // processing time (twin timing) as soon as it is acquired.
+        let stream =
+            cfg.pipeline.stream_bscans && perception.streams() && lp.controller().uses_bscans();
+        let pipe = Pipeline {
+            perception,
+            stream,
+            bscan_s: cfg.twin.timing.bscan_s,
+            share_s: cfg.twin.timing.processing_s / g.n_bscans.max(1) as f64,
+            n_bscans: g.n_bscans,
+            a_scans: g.a_scans,
+            frame: None,
+            free_s: 0.0,
+        };
+        let driver = Driver::new(trial, lp);
+        let t_engage = if driver.command_loop().phase() == Phase::Hold {
+            0.0
+        } else {
+            f64::INFINITY
+        };
+        let ref_distance = twin.truth().distance_um();
+        Ok(TwinTrial {
+            trial,
+            twin,
+            faults: Faults::new(&cfg.faults, seed),
+            pipe,
+            driver,
+            scan: B5Scan::allocate(&g, true),
+            command: TipVelocity::ZERO,
+            t_engage,
+            ref_distance,
+            pending_event: None,
+            outcome: TrialOutcome::new(trial),
+        })
+    }
+
+    /// B-scans and B5-scans acquired by `t` enter the pipeline.
+    fn acquire(&mut self, t: f64, observer: &mut dyn LoopObserver) -> Result<(), ExperimentError> {
         // Streaming: each B-scan enters the pipeline once acquired.
-        while let Some((b, f)) = stream.then(|| twin.poll_bscan()).flatten() {
-            pipe.bscan(f, b, &mut faults, &mut driver)?;
+        while let Some((b, f)) = self.pipe.stream.then(|| self.twin.poll_bscan()).flatten() {
+            self.pipe.bscan(f, b, &mut self.faults, &mut self.driver)?;
         }
         // A completed B5-scan enters the pipeline (unless a fault drops it).
-        if twin.poll_scan(t, &mut scan)? {
-            if let Some((measured, d_s)) = pipe.scan(&scan, &mut twin, &mut faults, &mut driver)? {
-                observer.scan(trial, &scan)?;
-                let done = pipe.free_s.max(t) + d_s;
-                pipe.free_s = done;
-                driver.push_scan(ScanArrival {
-                    at_s: done,
-                    measured,
-                    t_start_s: scan.t_start_s,
-                    t_end_s: scan.t_end_s,
-                    received_s: t,
-                });
-            }
+        if !self.twin.poll_scan(t, &mut self.scan)? {
+            return Ok(());
         }
+        let measured = self.pipe.scan(
+            &self.scan,
+            &mut self.twin,
+            &mut self.faults,
+            &mut self.driver,
+        )?;
+        if let Some((measured, d_s)) = measured {
+            observer.scan(self.trial, &self.scan)?;
+            let done = self.pipe.free_s.max(t) + d_s;
+            self.pipe.free_s = done;
+            self.driver.push_scan(ScanArrival {
+                at_s: done,
+                measured,
+                t_start_s: self.scan.t_start_s,
+                t_end_s: self.scan.t_end_s,
+                received_s: t,
+            });
+        }
+        Ok(())
+    }
+
+    /// The loop's step at `t`, and what it means for the trial.
+    fn control(
+        &mut self,
+        t: f64,
+        out: &mut RunResult,
+        observer: &mut dyn LoopObserver,
+    ) -> Result<(), ExperimentError> {
         let mut plant = TwinPlant {
-            twin: &mut twin,
-            faults: &mut faults,
+            twin: &mut self.twin,
+            faults: &mut self.faults,
         };
-        let step = driver.step(t, &mut plant, observer)?;
+        let step = self.driver.step(t, &mut plant, observer)?;
+        let trial = self.trial;
         out.interventions
-            .extend(driver.take_interventions().map(|f| Intervention {
+            .extend(self.driver.take_interventions().map(|f| Intervention {
                 trial,
                 t_s: f.t_s,
                 reason: f.reason,
             }));
         // Compensation engaged: errors count from here.
         if step.engaged {
-            t_engage = t;
-            ref_distance = twin.truth().distance_um();
+            self.t_engage = t;
+            self.ref_distance = self.twin.truth().distance_um();
         }
-        for d in driver.delivered() {
+        for d in self.driver.delivered() {
             let m = &d.arrival.measured.measurement;
             if d.inserted {
-                outcome.inserted = true;
-                outcome.insertion_time_s = t;
-                ref_distance = twin.truth().distance_um();
+                self.outcome.inserted = true;
+                self.outcome.insertion_time_s = t;
+                self.ref_distance = self.twin.truth().distance_um();
             }
-            pending_event = Some((m.seq, m.ilm_median_um));
+            self.pending_event = Some((m.seq, m.ilm_median_um));
             out.scans.push(ScanEvent {
                 trial,
                 phase: d.phase,
@@ -313,72 +351,123 @@ pub(crate) fn run_trial(
             });
         }
         if let Some(v) = step.sent {
-            command = v;
+            self.command = v;
         }
-        let truth = twin.truth();
-        let end = driver.end_step(t, observer)?;
+        Ok(())
+    }
+
+    /// The end of the step at `t`: time-outs, aborts, the injection's
+    /// depth and end. Returns the truth at `t`.
+    fn end_step(
+        &mut self,
+        t: f64,
+        observer: &mut dyn LoopObserver,
+    ) -> Result<TwinTruth, ExperimentError> {
+        let truth = self.twin.truth();
+        let end = self.driver.end_step(t, observer)?;
         if end.stop {
-            twin.command(t, TipVelocity::ZERO).ok();
-            command = TipVelocity::ZERO;
+            self.twin.command(t, TipVelocity::ZERO).ok();
+            self.command = TipVelocity::ZERO;
         }
-        outcome.aborted |= end.aborted;
-        if driver.command_loop().phase() == Phase::Inject {
-            track_depth(&mut outcome, truth.relative_depth());
-            if driver.end_injection(t, observer)? {
-                twin.command(t, TipVelocity::ZERO).ok();
-                command = TipVelocity::ZERO;
+        self.outcome.aborted |= end.aborted;
+        if self.driver.command_loop().phase() == Phase::Inject {
+            track_depth(&mut self.outcome, truth.relative_depth());
+            if self.driver.end_injection(t, observer)? {
+                self.twin.command(t, TipVelocity::ZERO).ok();
+                self.command = TipVelocity::ZERO;
             }
         }
+        Ok(truth)
+    }
+
+    /// The time-series row at `t`.
+    fn sample(&mut self, t: f64, truth: &TwinTruth) -> Sample {
+        let (seq, ilm) = self
+            .pending_event
+            .take()
+            .map_or((None, None), |(s, i)| (Some(s), i));
+        let distance = truth.distance_um();
+        Sample {
+            trial: self.trial,
+            t_s: t,
+            phase: self.driver.command_loop().phase(),
+            stage_z_um: truth.stage_z_um,
+            retina_z_um: truth.ilm_under_tip_um,
+            needle_tip_z_um: truth.tip_z_um,
+            distance_um: distance,
+            distance_error_um: distance - self.ref_distance,
+            relative_depth: truth.relative_depth(),
+            command_mm_per_s: self.command.vz_mm_per_s,
+            scan_seq: seq,
+            ilm_measured_um: ilm,
+        }
+    }
+
+    /// Whether the trial is over at `t`.
+    fn over(&self, t: f64, max_len_s: f64) -> bool {
+        let lp = self.driver.command_loop();
+        let phase = lp.phase();
+        let inject_over = t > lp.inject_start_s() + lp.inject_len_s() + 0.5;
+        (lp.is_injection() && phase == Phase::Done && inject_over)
+            || (phase == Phase::Done && !self.outcome.inserted)
+            || (phase == Phase::Hold && t >= self.t_engage + max_len_s - 1e-9)
+    }
+
+    /// The supervisor's counts into the run's, and the injection's outcome.
+    fn finish(mut self, out: &mut RunResult) -> Option<TrialOutcome> {
+        let lp = self.driver.command_loop();
+        if let Some(s) = lp.supervisor() {
+            let m = out.supervisor_counts.get_or_insert_with(BTreeMap::new);
+            for (r, n) in s.counts() {
+                *m.entry(r.name().to_string()).or_insert(0) += n;
+            }
+        }
+        if !lp.is_injection() {
+            return None;
+        }
+        let o = &mut self.outcome;
+        o.success = o.inserted && !o.aborted && !o.vitreous && !o.rpe_violation;
+        Some(self.outcome)
+    }
+}
+
+/// One trial: a fresh eye, needle and robot, stepped at the twin's
+/// physics step until the task is over.
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn run_trial(
+    cfg: &ExperimentConfig,
+    segmenters: &dyn SegmenterFactory,
+    trial: usize,
+    seed: u64,
+    max_len_s: f64,
+    out: &mut RunResult,
+    observer: &mut dyn LoopObserver,
+    progress: &mut dyn FnMut(f64),
+) -> Result<Option<TrialOutcome>, ExperimentError> {
+    let mut tt = TwinTrial::new(cfg, segmenters, trial, seed, max_len_s, observer)?;
+    let dt = mocomp_twin::DT_S;
+    let sample_every = ((cfg.output.sample_period_s / dt).round() as usize).max(1);
+    let n_steps = ((max_len_s + tt.driver.command_loop().max_warmup_s()) / dt).round() as usize;
+    let progress_every = (n_steps / 200).max(1);
+    for k in 0..=n_steps {
+        let t = k as f64 * dt;
+        if k > 0 {
+            tt.twin.advance_to(t);
+        }
+        tt.acquire(t, observer)?;
+        tt.control(t, out, observer)?;
+        let truth = tt.end_step(t, observer)?;
         if k % sample_every == 0 {
-            let (seq, ilm) = pending_event
-                .take()
-                .map_or((None, None), |(s, i)| (Some(s), i));
-            let distance = truth.distance_um();
-            let sample = Sample {
-                trial,
-                t_s: t,
-                phase: driver.command_loop().phase(),
-                stage_z_um: truth.stage_z_um,
-                retina_z_um: truth.ilm_under_tip_um,
-                needle_tip_z_um: truth.tip_z_um,
-                distance_um: distance,
-                distance_error_um: distance - ref_distance,
-                relative_depth: truth.relative_depth(),
-                command_mm_per_s: command.vz_mm_per_s,
-                scan_seq: seq,
-                ilm_measured_um: ilm,
-            };
+            let sample = tt.sample(t, &truth);
             observer.sample(&sample)?;
             out.samples.push(sample);
         }
         if k % progress_every == 0 {
             progress(k as f64 / n_steps as f64);
         }
-        let lp = driver.command_loop();
-        let phase = lp.phase();
-        let inject_over = t > lp.inject_start_s() + lp.inject_len_s() + 0.5;
-        if lp.is_injection() && phase == Phase::Done && inject_over {
-            break;
-        }
-        if phase == Phase::Done && !outcome.inserted {
-            break;
-        }
-        if phase == Phase::Hold && t >= t_engage + max_len_s - 1e-9 {
+        if tt.over(t, max_len_s) {
             break;
         }
     }
-    let lp = driver.command_loop();
-    if let Some(s) = lp.supervisor() {
-        let m = out.supervisor_counts.get_or_insert_with(BTreeMap::new);
-        for (r, n) in s.counts() {
-            *m.entry(r.name().to_string()).or_insert(0) += n;
-        }
-    }
-    if lp.is_injection() {
-        outcome.success =
-            outcome.inserted && !outcome.aborted && !outcome.vitreous && !outcome.rpe_violation;
-        Ok(Some(outcome))
-    } else {
-        Ok(None)
-    }
+    Ok(tt.finish(out))
 }

@@ -225,33 +225,50 @@ pub fn run_node(
     plant.vel.stop(io::wall_s());
     let commands = plant.commands;
     let finished = recorder.map(|r| r.finish());
+    let supervisor = driver.command_loop().supervisor().map(|s| {
+        s.counts()
+            .map(|(r, n)| (r.name().to_string(), n))
+            .collect::<BTreeMap<_, _>>()
+    });
+    summarise(&who, &counts, commands, supervisor, stats)?;
+    rn.shutdown();
+    if let Some(f) = finished {
+        f?;
+    }
+    result
+}
+
+/// Says what the node did, and writes it as JSON to `stats`.
+fn summarise(
+    who: &str,
+    counts: &Counts,
+    commands: u64,
+    supervisor: Option<BTreeMap<String, u64>>,
+    stats: Option<&Path>,
+) -> Result<(), NodeError> {
     let mut lat = counts.latencies_ms.clone();
     let (p50, p99) = (percentile(&mut lat, 0.5), percentile(&mut lat, 0.99));
     eprintln!(
         "{who}: {} B5-scans, {commands} commands; latency last B-scan -> command p50 {p50:.2} ms, p99 {p99:.2} ms; problems {:?}",
         counts.scans_used, counts.problems.counts
     );
-    if let Some(path) = stats {
-        let s = serde_json::json!({
-            "scans": counts.scans_used,
-            "commands": commands,
-            "latency_ms_p50": p50,
-            "latency_ms_p99": p99,
-            "latency_ms": counts.latencies_ms,
-            "problems": counts.problems.counts,
-            "supervisor": driver.command_loop().supervisor().map(|s| s.counts().map(|(r, n)| (r.name().to_string(), n)).collect::<BTreeMap<_, _>>()),
-        });
-        let text = serde_json::to_string_pretty(&s).unwrap_or_default() + "\n";
-        std::fs::write(path, text).map_err(|source| NodeError::Write {
-            path: path.to_path_buf(),
-            source,
-        })?;
-    }
-    rn.shutdown();
-    if let Some(f) = finished {
-        f?;
-    }
-    result
+    let Some(path) = stats else {
+        return Ok(());
+    };
+    let s = serde_json::json!({
+        "scans": counts.scans_used,
+        "commands": commands,
+        "latency_ms_p50": p50,
+        "latency_ms_p99": p99,
+        "latency_ms": counts.latencies_ms,
+        "problems": counts.problems.counts,
+        "supervisor": supervisor,
+    });
+    let text = serde_json::to_string_pretty(&s).unwrap_or_default() + "\n";
+    std::fs::write(path, text).map_err(|source| NodeError::Write {
+        path: path.to_path_buf(),
+        source,
+    })
 }
 
 /// The node's loop state: ROS inputs to the driver.

@@ -161,22 +161,20 @@ fn check_size(b: &BScan) -> Result<(), PerceptionError> {
     Ok(())
 }
 
-fn segment_one(p: &ClassicalParams, img: &BScan, sc: &mut Scratch, out: &mut LabelMap) {
-    let (cols, rows) = (img.a_scans(), img.rows());
-    sc.lat.resize(rows, 0);
-    sc.s.resize(rows, 0);
-    sc.pre.resize(rows + 1, 0);
-    for v in [&mut sc.ilm, &mut sc.rpe, &mut sc.needle] {
-        v.clear();
-        v.resize(cols, f32::NAN);
-    }
-    // Noise floor and tissue level from a sparse histogram of the image.
-    sc.hist.clear();
-    sc.hist.resize(256, 0);
+/// The image's noise floor and the ILM's least rise above it.
+struct Levels {
+    floor: f32,
+    rise: f32,
+}
+
+/// Noise floor and tissue level from a sparse histogram of the image.
+fn levels(p: &ClassicalParams, img: &BScan, hist: &mut Vec<u32>) -> Levels {
+    hist.clear();
+    hist.resize(256, 0);
     let mut n = 0u32;
-    for c in (0..cols).step_by(3) {
+    for c in (0..img.a_scans()).step_by(3) {
         for &v in img.a_scan(c).iter().step_by(2) {
-            sc.hist[v as usize] += 1;
+            hist[v as usize] += 1;
             n += 1;
         }
     }
@@ -192,15 +190,149 @@ fn segment_one(p: &ClassicalParams, img: &BScan, sc: &mut Scratch, out: &mut Lab
         255.0
     };
     // Mean of the darkest 40%: the vitreous / shadow level of the box mean.
-    let p40 = pct(&sc.hist, 0.4) as usize;
+    let p40 = pct(hist, 0.4) as usize;
     let (mut sum, mut cnt) = (0.0f64, 0.0f64);
-    for (i, &k) in sc.hist.iter().enumerate().take(p40 + 1) {
+    for (i, &k) in hist.iter().enumerate().take(p40 + 1) {
         sum += i as f64 * k as f64;
         cnt += k as f64;
     }
     let floor = (sum / cnt.max(1.0)) as f32 + 4.0;
-    let tissue = pct(&sc.hist, 0.97);
-    let rise = p.ilm_min_rise.max(0.22 * (tissue - floor));
+    let tissue = pct(hist, 0.97);
+    Levels {
+        floor,
+        rise: p.ilm_min_rise.max(0.22 * (tissue - floor)),
+    }
+}
+
+/// Axial 5-row box on the lateral sums: S = sum of 25 pixels (u16),
+/// written as shifted adds so that it vectorises.
+fn axial_box(lat: &[u16], s: &mut [u16]) {
+    let n = lat.len();
+    let taps = lat[0..n - 4]
+        .iter()
+        .zip(&lat[1..n - 3])
+        .zip(&lat[2..n - 2])
+        .zip(&lat[3..n - 1])
+        .zip(&lat[4..n]);
+    for (o, ((((a, b), c), d), e)) in s[2..n - 2].iter_mut().zip(taps) {
+        *o = a + b + c + d + e;
+    }
+    s[0] = 3 * lat[0] + lat[1] + lat[2];
+    s[1] = 2 * lat[0] + lat[1] + lat[2] + lat[3];
+    s[n - 2] = lat[n - 4] + lat[n - 3] + 2 * lat[n - 2] + lat[n - 1];
+    s[n - 1] = lat[n - 3] + lat[n - 2] + 3 * lat[n - 1];
+}
+
+/// The needle in one A-scan: a bright 3-row run followed by shadow. Its
+/// sub-row top, and the row above which the ILM is sought.
+struct NeedleHit {
+    top: f32,
+    above_r: usize,
+}
+
+fn find_needle(p: &ClassicalParams, raw: &[u8], pre: &[u32], floor: f32) -> Option<NeedleHit> {
+    let rows = raw.len();
+    let wsum = |a: usize, b: usize| pre[b] - pre[a];
+    let lvl3 = (3.0 * p.needle_level) as u32;
+    let lvl1 = p.needle_level.clamp(0.0, 255.0) as u8;
+    let dark = ((floor + p.shadow_margin) * 32.0) as u32;
+    let mut r = 1;
+    while r + 45 < rows {
+        // Fast skip to the next pixel bright enough to start a run.
+        match first_at_least_u8(&raw[r..rows - 45], lvl1) {
+            Some(k) => r += k,
+            None => break,
+        }
+        let a3 = wsum(r.saturating_sub(1), r + 2);
+        if a3 >= lvl3 && wsum(r + 8, r + 40) < dark {
+            let lo = wsum(r.saturating_sub(8), r.saturating_sub(3).max(1)) as f32 / 5.0;
+            let pk = raw[r..r + 3].iter().copied().max().unwrap_or(255) as f32;
+            let half = 0.5 * (lo + pk);
+            let mut k = r.saturating_sub(4).max(1);
+            while k < r + 2 && (raw[k] as f32) < half {
+                k += 1;
+            }
+            let (a, b) = (raw[k - 1] as f32, raw[k] as f32);
+            let f = k as f32 - 1.0 + ((half - a) / (b - a).max(1.0)).clamp(0.0, 1.0);
+            return Some(NeedleHit {
+                top: f,
+                above_r: k.saturating_sub(1),
+            });
+        }
+        r += 1;
+    }
+    None
+}
+
+/// ILM: the first persistent rise of the box sums `s` above `limit`.
+fn find_ilm(s: &[u16], thr: u16, limit: usize) -> f32 {
+    let mut r = 2;
+    while r < limit {
+        match first_at_least_u16(&s[r..limit], thr.saturating_add(1)) {
+            Some(k) => r += k,
+            None => break,
+        }
+        let m: u32 = s[r..r + 8].iter().map(|&v| v as u32).sum();
+        if m > 8 * thr as u32 {
+            return half_max_up(s, r, 10, 8);
+        }
+        r += 1;
+    }
+    f32::NAN
+}
+
+/// RPE: the brightest 5-row band in the window below the ILM (at row
+/// `il`), its top edge half-way between the dark band above and the peak.
+fn find_rpe(p: &ClassicalParams, s: &[u16], il: usize, needle_r: usize, rise: f32) -> f32 {
+    let rows = s.len();
+    let w0 = il + p.rpe_window_rows[0];
+    let w1 = (il + p.rpe_window_rows[1])
+        .min(needle_r)
+        .min(rows.saturating_sub(6));
+    if w0 + 8 >= w1 {
+        return f32::NAN;
+    }
+    let mut best = (0u32, w0);
+    let mut band: u32 = s[w0..w0 + 5].iter().map(|&v| v as u32).sum();
+    for r in w0..w1 {
+        if band > best.0 {
+            best = (band, r);
+        }
+        band = band + s[r + 5] as u32 - s[r] as u32;
+    }
+    let pk_r = best.1 + 2;
+    let lo_start = pk_r.saturating_sub(22).max(w0.saturating_sub(10));
+    let lo = s[lo_start..pk_r].iter().copied().min().unwrap_or(0) as f32;
+    let pk = s[pk_r.saturating_sub(2)..(pk_r + 4).min(rows)]
+        .iter()
+        .copied()
+        .max()
+        .unwrap_or(0) as f32;
+    if pk - lo < 0.5 * rise * 25.0 {
+        return f32::NAN;
+    }
+    let half = 0.5 * (lo + pk);
+    let mut k = pk_r;
+    while k > lo_start && s[k - 1] as f32 >= half {
+        k -= 1;
+    }
+    if k == 0 {
+        return f32::NAN;
+    }
+    let (a, b) = (s[k - 1] as f32, s[k] as f32);
+    k as f32 - 1.0 + ((half - a) / (b - a).max(1e-3)).clamp(0.0, 1.0)
+}
+
+fn segment_one(p: &ClassicalParams, img: &BScan, sc: &mut Scratch, out: &mut LabelMap) {
+    let (cols, rows) = (img.a_scans(), img.rows());
+    sc.lat.resize(rows, 0);
+    sc.s.resize(rows, 0);
+    sc.pre.resize(rows + 1, 0);
+    for v in [&mut sc.ilm, &mut sc.rpe, &mut sc.needle] {
+        v.clear();
+        v.resize(cols, f32::NAN);
+    }
+    let Levels { floor, rise } = levels(p, img, &mut sc.hist);
 
     // Lateral running sum over 5 A-scans (edges replicated).
     let colv = |c: isize| img.a_scan(c.clamp(0, cols as isize - 1) as usize);
@@ -210,7 +342,6 @@ fn segment_one(p: &ClassicalParams, img: &BScan, sc: &mut Scratch, out: &mut Lab
             *l += v as u16;
         }
     }
-    let rows_u = rows;
     for c in 0..cols {
         if c > 0 {
             let (add, sub) = (colv(c as isize + 2), colv(c as isize - 3));
@@ -218,130 +349,28 @@ fn segment_one(p: &ClassicalParams, img: &BScan, sc: &mut Scratch, out: &mut Lab
                 *l = *l + a as u16 - s as u16;
             }
         }
-        // Axial 5-row box on the lateral sums: S = sum of 25 pixels (u16),
-        // written as shifted adds so that it vectorises.
-        {
-            let lat = &sc.lat;
-            let s = &mut sc.s;
-            let n = rows_u;
-            let taps = lat[0..n - 4]
-                .iter()
-                .zip(&lat[1..n - 3])
-                .zip(&lat[2..n - 2])
-                .zip(&lat[3..n - 1])
-                .zip(&lat[4..n]);
-            for (o, ((((a, b), c), d), e)) in s[2..n - 2].iter_mut().zip(taps) {
-                *o = a + b + c + d + e;
-            }
-            s[0] = 3 * lat[0] + lat[1] + lat[2];
-            s[1] = 2 * lat[0] + lat[1] + lat[2] + lat[3];
-            s[rows_u - 2] =
-                lat[rows_u - 4] + lat[rows_u - 3] + 2 * lat[rows_u - 2] + lat[rows_u - 1];
-            s[rows_u - 1] = lat[rows_u - 3] + lat[rows_u - 2] + 3 * lat[rows_u - 1];
-        }
+        axial_box(&sc.lat, &mut sc.s);
         let raw = img.a_scan(c);
         // Prefix sums of the raw A-scan for O(1) window means.
-        {
-            let pre = &mut sc.pre;
-            let mut acc = 0u32;
-            pre[0] = 0;
-            for (k, &v) in raw.iter().enumerate() {
-                acc += v as u32;
-                pre[k + 1] = acc;
-            }
+        let mut acc = 0u32;
+        sc.pre[0] = 0;
+        for (k, &v) in raw.iter().enumerate() {
+            acc += v as u32;
+            sc.pre[k + 1] = acc;
         }
-        let pre = &sc.pre;
-        let wsum = |a: usize, b: usize| pre[b] - pre[a];
-        // Needle: bright 3-row run followed by shadow.
         let mut needle_r = rows;
-        let lvl3 = (3.0 * p.needle_level) as u32;
-        let lvl1 = p.needle_level.clamp(0.0, 255.0) as u8;
-        let dark = ((floor + p.shadow_margin) * 32.0) as u32;
-        let mut r = 1;
-        while r + 45 < rows {
-            // Fast skip to the next pixel bright enough to start a run.
-            match first_at_least_u8(&raw[r..rows - 45], lvl1) {
-                Some(k) => r += k,
-                None => break,
-            }
-            let a3 = wsum(r.saturating_sub(1), r + 2);
-            if a3 >= lvl3 && wsum(r + 8, r + 40) < dark {
-                let lo = wsum(r.saturating_sub(8), r.saturating_sub(3).max(1)) as f32 / 5.0;
-                let pk = raw[r..r + 3].iter().copied().max().unwrap_or(255) as f32;
-                let half = 0.5 * (lo + pk);
-                let mut k = r.saturating_sub(4).max(1);
-                while k < r + 2 && (raw[k] as f32) < half {
-                    k += 1;
-                }
-                let (a, b) = (raw[k - 1] as f32, raw[k] as f32);
-                let f = k as f32 - 1.0 + ((half - a) / (b - a).max(1.0)).clamp(0.0, 1.0);
-                sc.needle[c] = f;
-                needle_r = k.saturating_sub(1);
-                break;
-            }
-            r += 1;
+        if let Some(hit) = find_needle(p, raw, &sc.pre, floor) {
+            sc.needle[c] = hit.top;
+            needle_r = hit.above_r;
         }
         // ILM: first persistent rise, above the needle.
-        let s = &sc.s;
         let thr = ((floor + rise) * 25.0) as u16;
-        let limit = needle_r.min(rows - 12);
-        let mut ilm_f = f32::NAN;
-        let mut r = 2;
-        while r < limit {
-            match first_at_least_u16(&s[r..limit], thr.saturating_add(1)) {
-                Some(k) => r += k,
-                None => break,
-            }
-            let m: u32 = s[r..r + 8].iter().map(|&v| v as u32).sum();
-            if m > 8 * thr as u32 {
-                ilm_f = half_max_up(s, r, 10, 8);
-                break;
-            }
-            r += 1;
-        }
+        let ilm_f = find_ilm(&sc.s, thr, needle_r.min(rows - 12));
         if ilm_f.is_nan() {
             continue;
         }
         sc.ilm[c] = ilm_f;
-        // RPE: brightest 5-row band in the window below the ILM.
-        let il = ilm_f.max(0.0) as usize;
-        let w0 = il + p.rpe_window_rows[0];
-        let w1 = (il + p.rpe_window_rows[1])
-            .min(needle_r)
-            .min(rows.saturating_sub(6));
-        if w0 + 8 >= w1 {
-            continue;
-        }
-        let mut best = (0u32, w0);
-        let mut band: u32 = s[w0..w0 + 5].iter().map(|&v| v as u32).sum();
-        for r in w0..w1 {
-            if band > best.0 {
-                best = (band, r);
-            }
-            band = band + s[r + 5] as u32 - s[r] as u32;
-        }
-        let pk_r = best.1 + 2;
-        // Top edge: half-way between the dark band above and the peak.
-        let lo_start = pk_r.saturating_sub(22).max(w0.saturating_sub(10));
-        let lo = s[lo_start..pk_r].iter().copied().min().unwrap_or(0) as f32;
-        let pk = s[pk_r.saturating_sub(2)..(pk_r + 4).min(rows)]
-            .iter()
-            .copied()
-            .max()
-            .unwrap_or(0) as f32;
-        if pk - lo < 0.5 * rise * 25.0 {
-            continue;
-        }
-        let half = 0.5 * (lo + pk);
-        let mut k = pk_r;
-        while k > lo_start && s[k - 1] as f32 >= half {
-            k -= 1;
-        }
-        if k == 0 {
-            continue;
-        }
-        let (a, b) = (s[k - 1] as f32, s[k] as f32);
-        sc.rpe[c] = k as f32 - 1.0 + ((half - a) / (b - a).max(1e-3)).clamp(0.0, 1.0);
+        sc.rpe[c] = find_rpe(p, &sc.s, ilm_f.max(0.0) as usize, needle_r, rise);
     }
     lateral_outliers(&mut sc.ilm, &mut sc.med, p.median_window, p.outlier_rows);
     lateral_outliers(&mut sc.rpe, &mut sc.med, p.median_window, p.outlier_rows);

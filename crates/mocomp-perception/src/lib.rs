@@ -4,6 +4,7 @@
 
 mod classical;
 mod oracle;
+pub mod postprocess;
 mod surfaces;
 mod tracker;
 

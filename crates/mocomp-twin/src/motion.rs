@@ -21,8 +21,8 @@ use std::f64::consts::TAU;
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum HeartModel {
-    /// Each beat's whole waveform stretches to its own period (the model
-    /// until session 15). The progress of a beat's rise then tells when
+    /// Each beat's whole waveform stretches to its own period (the
+    /// default). The progress of a beat's rise then tells when
     /// the next beat will come, which a real heart does not.
     #[default]
     Stretched,
