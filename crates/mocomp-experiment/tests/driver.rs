@@ -58,7 +58,7 @@ impl Plant for ScriptedPlant {
 /// An arrival of the runner's tape, with the step it was delivered at.
 enum Arrival {
     Bscan(BscanArrival),
-    Scan(ScanArrival),
+    Scan(Box<ScanArrival>),
 }
 
 fn drive_like_the_runner(cfg: &ExperimentConfig) {
@@ -139,7 +139,7 @@ fn drive_like_the_runner(cfg: &ExperimentConfig) {
                 let (_, m, scan) = &measured[seq];
                 arrivals.push((
                     *t_s,
-                    Arrival::Scan(ScanArrival {
+                    Arrival::Scan(Box::new(ScanArrival {
                         at_s: *t_s,
                         measured: MeasuredScan {
                             measurement: *m,
@@ -148,7 +148,7 @@ fn drive_like_the_runner(cfg: &ExperimentConfig) {
                         t_start_s: scan.t_start_s,
                         t_end_s: scan.t_end_s,
                         received_s: *t_s,
-                    }),
+                    })),
                 ));
             }
             _ => {}
@@ -188,7 +188,7 @@ fn drive_like_the_runner(cfg: &ExperimentConfig) {
         while let Some((_, a)) = next.next_if(|(t_s, _)| *t_s <= t + 1e-12) {
             match a {
                 Arrival::Bscan(a) => driver.push_bscan(a),
-                Arrival::Scan(a) => driver.push_scan(a),
+                Arrival::Scan(a) => driver.push_scan(*a),
             }
         }
         driver.step(t, &mut plant, &mut seen).unwrap();

@@ -297,14 +297,13 @@ mod tests {
             }
         );
         fr.admit(stamp(2, 0), stamp(2, 0));
-        // B-scan 1 of frame 2 lost.
-        let a = fr.admit(stamp(2, 2), stamp(2, 2));
+        // B-scans 1-4 of frame 2 lost: the partial B5-scan is dropped when
+        // frame 3 begins, and frame 3 is grouped.
+        let a = fr.admit(stamp(3, 0), stamp(3, 0));
         assert!(matches!(
             a.dropped_before,
             Some(FrameProblem::MissingBscan { have: 1, .. })
         ));
-        assert_eq!(a.slot, Slot::Waiting);
-        let a = fr.admit(stamp(3, 0), stamp(3, 0));
         assert_eq!(
             a.slot,
             Slot::Take {
@@ -313,6 +312,15 @@ mod tests {
                 complete: false
             }
         );
+        // A B-scan lost mid-frame (told by the adapter): the rest of the
+        // frame waits for the next.
+        fr.lost(None);
+        assert_eq!(fr.admit(stamp(3, 2), stamp(3, 2)).slot, Slot::Waiting);
+        assert_eq!(fr.admit(stamp(3, 3), stamp(3, 3)).slot, Slot::Waiting);
+        assert!(matches!(
+            fr.admit(stamp(4, 0), stamp(4, 0)).slot,
+            Slot::Take { seq: 3, b: 0, .. }
+        ));
     }
 
     /// Stale data is dropped, never queued: a streamed B-scan on arrival,

@@ -236,3 +236,46 @@ fn toml_like(text: &str) -> Result<NodeConfig, NodeError> {
     cfg.validate()?;
     Ok(cfg)
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Every section is optional; what is given replaces the default;
+    /// unknown keys and bad values are errors that name them.
+    #[test]
+    fn the_hardware_file_is_validated() {
+        let c = NodeConfig::from_toml("").unwrap();
+        assert_eq!(c, NodeConfig::default());
+        let c = NodeConfig::from_toml(
+            "[oct]\nscan_period_s = 0.2\n[robot]\nz_sign = 1.0\n[ros]\ncrtk = true\n",
+        )
+        .unwrap();
+        assert_eq!(
+            (c.oct.scan_period_s, c.robot.z_sign, c.ros.crtk),
+            (0.2, 1.0, true)
+        );
+        assert_eq!(c.ros.velocity_topic(), "servo_cv");
+        assert_eq!(c.oct.mono16_shift, 8);
+        for (bad, names) in [
+            ("[oct]\nwobble = 1\n", "wobble"),
+            ("[twin.robot]\nlatency_s = 0.1\n", "twin"),
+            ("[robot]\nz_sign = 0.5\n", "z-sign"),
+            ("[node]\nstale_after_s = -1.0\n", "stale-after"),
+            ("[oct]\nscan_period_s = nan\n", "scan_period_s"),
+        ] {
+            let e = NodeConfig::from_toml(bad).unwrap_err().to_string();
+            assert!(e.contains(names), "{bad}: {e}");
+        }
+    }
+
+    /// The framer follows the hardware and the pipeline's choice.
+    #[test]
+    fn the_framer_follows_the_oct() {
+        let c = NodeConfig::default();
+        let f = c.framer(true);
+        assert_eq!((f.n_bscans, f.stream), (c.oct.geometry.n_bscans, true));
+        assert_eq!(f.stale_after_s, c.node.stale_after_s);
+        f.validate().unwrap();
+    }
+}

@@ -33,8 +33,6 @@ pub fn wall_s() -> f64 {
         .map_or(0.0, |d| d.as_secs_f64())
 }
 
-/// How to reach ROS and which topics to use (both nodes).
-
 /// Whether SIGINT or SIGTERM asked the node to stop.
 pub fn shutdown_requested() -> bool {
     SHUTDOWN.load(Ordering::SeqCst)

@@ -203,8 +203,6 @@ impl Drop for PerceptionWorker {
     }
 }
 
-/// `mocomp twin-node` arguments.
-
 #[cfg(test)]
 mod tests {
     use super::*;
