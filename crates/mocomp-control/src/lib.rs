@@ -18,7 +18,7 @@ pub use kalman::{Kalman, ProcessModel, Update};
 pub use paper::{PaperController, PaperParams};
 pub use planner::{Planner, PlannerModel, PLAN_STEPS};
 pub use predictive::{PredictiveController, PredictiveParams};
-pub use supervisor::{Reason, Supervisor, SupervisorParams};
+pub use supervisor::{Reason, ReasonSet, Supervisor, SupervisorParams};
 
 use mocomp_core::{TipPosition, TipVelocity};
 use mocomp_perception::ScanMeasurement;

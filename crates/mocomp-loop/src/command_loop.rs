@@ -14,7 +14,9 @@ use crate::config::{ControllerConfig, LoopConfig, TaskConfig};
 use crate::engage::EngageRule;
 use crate::events::{Fired, Phase};
 use crate::LoopError;
-use mocomp_control::{Controller, InsertionController, InsertionState, Reason, Supervisor};
+use mocomp_control::{
+    Controller, InsertionController, InsertionState, Reason, ReasonSet, Supervisor,
+};
 use mocomp_core::{TipPosition, TipVelocity};
 use mocomp_perception::ScanMeasurement;
 
@@ -43,7 +45,7 @@ pub struct CommandLoop {
     controller: Box<dyn Controller>,
     insertion: Option<InsertionController>,
     supervisor: Option<Supervisor>,
-    prev_fired: u8,
+    prev_fired: ReasonSet,
     engage: EngageRule,
     timeout_s: f64,
     inject_len_s: f64,
@@ -120,7 +122,7 @@ impl CommandLoop {
             controller,
             insertion,
             supervisor,
-            prev_fired: 0,
+            prev_fired: ReasonSet::EMPTY,
             engage,
             timeout_s,
             inject_len_s,
@@ -155,8 +157,8 @@ impl CommandLoop {
     pub fn supervisor(&self) -> Option<&Supervisor> {
         self.supervisor.as_ref()
     }
-    /// Rules active at the last command (bit mask of [`Reason`]).
-    pub fn fired(&self) -> u8 {
+    /// Rules active at the last command.
+    pub fn fired(&self) -> ReasonSet {
         self.prev_fired
     }
 
@@ -186,7 +188,7 @@ impl CommandLoop {
         let v = match self.supervisor.as_mut() {
             Some(s) => {
                 let (v, fired) = s.filter(t, requested, robot);
-                for r in Supervisor::reasons(fired & !self.prev_fired) {
+                for r in fired.without(self.prev_fired).iter() {
                     log(Fired {
                         t_s: t,
                         reason: r.name(),
@@ -322,7 +324,7 @@ impl CommandLoop {
             e.stop = true;
         }
         // A supervisor retraction stops the pump: the injection is aborted.
-        if self.phase == Phase::Inject && self.prev_fired & Reason::Retract.bit_mask() != 0 {
+        if self.phase == Phase::Inject && self.prev_fired.contains(Reason::Retract) {
             e.aborted = true;
             self.phase = Phase::Done;
         }

@@ -7,6 +7,7 @@ use crate::config::NodeConfig;
 use crate::io::{self, PoseIn, Problems, VelocityOut};
 use crate::worker::{BscanJob, Done, PerceptionWorker, PIPELINE_DEPTH};
 use crate::NodeError;
+use mocomp_control::ReasonSet;
 use mocomp_core::{BScan, TipPosition, TipVelocity};
 use mocomp_experiment::runner::trial_controller;
 use mocomp_experiment::{ExperimentConfig, TaskConfig};
@@ -66,17 +67,6 @@ impl Plant for RosPlant<'_> {
         self.vel.send(v, self.z_sign, io::wall_s());
         self.commands += 1;
         Ok(())
-    }
-}
-
-fn fired_names(mask: u8) -> String {
-    let names: Vec<&str> = mocomp_control::Supervisor::reasons(mask)
-        .map(|r| r.name())
-        .collect();
-    if names.is_empty() {
-        "ok".into()
-    } else {
-        names.join(",")
     }
 }
 
@@ -211,7 +201,7 @@ pub fn run_node(
         buffer_skip: false,
         started: false,
         next_idle_zero_s: 0.0,
-        last_mask: u8::MAX,
+        last_fired: None,
     };
     let result = run.run(
         &mut driver,
@@ -292,7 +282,8 @@ struct NodeLoop<'a> {
     /// moved): the node only says "zero" at 10 Hz.
     started: bool,
     next_idle_zero_s: f64,
-    last_mask: u8,
+    /// The supervisor's active rules, as last published (`None`: never).
+    last_fired: Option<ReasonSet>,
 }
 
 impl NodeLoop<'_> {
@@ -365,11 +356,11 @@ impl NodeLoop<'_> {
                     self.who, f.reason, f.t_s
                 );
             }
-            let mask = driver.command_loop().fired();
-            if mask != self.last_mask {
-                self.last_mask = mask;
+            let fired = driver.command_loop().fired();
+            if self.last_fired != Some(fired) {
+                self.last_fired = Some(fired);
                 state.supervisor.publish(&RosString {
-                    data: fired_names(mask),
+                    data: fired.to_string(),
                 });
             }
         }

@@ -11,7 +11,7 @@ use mocomp_core::{B5Scan, ScanSource, TipRobot, TipVelocity};
 use mocomp_experiment::{ExperimentConfig, Phase, Sample};
 use mocomp_loop::TrialStart;
 use mocomp_record::{Recorder, RunInfo};
-use mocomp_ros::msg::{Float64, Header, Image, Time, Vector3};
+use mocomp_ros::msg::{Float64, Image, Vector3};
 use mocomp_ros::{Publisher, Subscriber};
 use mocomp_twin::{Motion, Twin};
 use std::collections::VecDeque;
@@ -432,18 +432,13 @@ fn publish_scan(images: &mut Publisher<Image>, scan: &B5Scan, t0: f64, row_major
     let n = scan.bscans.len();
     for (b, img) in scan.bscans.iter().enumerate() {
         img.to_row_major(row_major);
-        images.publish(&Image {
-            header: Header {
-                seq: (scan.seq * n as u64 + b as u64) as u32,
-                stamp: Time::from_s(t0 + scan.t_bscan_s[b]),
-                frame_id: "oct".into(),
-            },
-            height: img.rows() as u32,
-            width: img.a_scans() as u32,
-            encoding: "mono8".into(),
-            is_bigendian: 0,
-            step: img.a_scans() as u32,
-            data: std::mem::take(row_major),
-        });
+        images.publish(&Image::mono8(
+            (scan.seq * n as u64 + b as u64) as u32,
+            t0 + scan.t_bscan_s[b],
+            "oct",
+            img.a_scans(),
+            img.rows(),
+            std::mem::take(row_major),
+        ));
     }
 }

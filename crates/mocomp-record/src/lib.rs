@@ -228,19 +228,14 @@ impl Recorder {
         for (b, img) in scan.bscans.iter().enumerate() {
             let t = scan.t_bscan_s.get(b).copied().unwrap_or(scan.t_start_s);
             img.to_row_major(&mut self.row_major);
-            let msg = Image {
-                header: Header {
-                    seq: (scan.seq * scan.bscans.len() as u64 + b as u64) as u32,
-                    stamp: Time::from_s(t),
-                    frame_id: "oct".into(),
-                },
-                height: img.rows() as u32,
-                width: img.a_scans() as u32,
-                encoding: "mono8".into(),
-                is_bigendian: 0,
-                step: img.a_scans() as u32,
-                data: std::mem::take(&mut self.row_major),
-            };
+            let msg = Image::mono8(
+                (scan.seq * scan.bscans.len() as u64 + b as u64) as u32,
+                t,
+                "oct",
+                img.a_scans(),
+                img.rows(),
+                std::mem::take(&mut self.row_major),
+            );
             self.buf.clear();
             msg.encode(&mut self.buf);
             self.row_major = msg.data;

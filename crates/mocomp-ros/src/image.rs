@@ -20,6 +20,31 @@ pub enum ImageError {
 }
 
 impl Image {
+    /// A mono8 image of `width` x `height` row-major pixels, stamped
+    /// `stamp_s` (s since the epoch).
+    pub fn mono8(
+        seq: u32,
+        stamp_s: f64,
+        frame_id: &str,
+        width: usize,
+        height: usize,
+        data: Vec<u8>,
+    ) -> Image {
+        Image {
+            header: crate::msg::Header {
+                seq,
+                stamp: crate::msg::Time::from_s(stamp_s),
+                frame_id: frame_id.into(),
+            },
+            height: height as u32,
+            width: width as u32,
+            encoding: "mono8".into(),
+            is_bigendian: 0,
+            step: width as u32,
+            data,
+        }
+    }
+
     /// The pixels as 8-bit grey levels, row-major: mono8 as is, mono16
     /// shifted right by `mono16_shift` bits and clamped to 255 (8 keeps the
     /// top byte of full-range 16-bit data; 4 suits 12-bit data in 16-bit

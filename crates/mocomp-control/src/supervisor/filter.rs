@@ -2,7 +2,7 @@
 //! docs): stale data, low quality, no-go depth, pose lost, limits; and the
 //! count of their episodes.
 
-use super::{Reason, Supervisor};
+use super::{Reason, ReasonSet, Supervisor};
 use mocomp_core::{TipPosition, TipVelocity, UM_PER_MM};
 
 /// Longest stretch of unchanged commands the acceleration limit counts
@@ -15,13 +15,13 @@ const ACCEL_WINDOW_S: f64 = 0.01;
 
 impl Supervisor {
     /// Filters a requested command at `now_s`; returns what to send and the
-    /// rules that fired in this call (bit set).
+    /// rules that fired in this call.
     pub fn filter(
         &mut self,
         now_s: f64,
         requested: TipVelocity,
         robot: Option<TipPosition>,
-    ) -> (TipVelocity, u8) {
+    ) -> (TipVelocity, ReasonSet) {
         if let Some(r) = robot.filter(|r| r.z_um.is_finite()) {
             self.robot_z_um = Some(r.z_um);
             self.last_pose_t_s = now_s;
@@ -31,16 +31,16 @@ impl Supervisor {
         } else {
             0.0
         };
-        let mut fired = 0u8;
+        let mut fired = ReasonSet::EMPTY;
         let mut v = requested;
         if !v.is_finite() {
             v = TipVelocity::ZERO;
-            fired |= Reason::NonFinite.bit();
+            fired.insert(Reason::NonFinite);
         }
         v = self.data_rules(now_s, v, &mut fired);
         v = self.no_go_depth(now_s, v, &mut fired);
         if self.p.pose_timeout_s > 0.0 && now_s - self.last_pose_t_s > self.p.pose_timeout_s {
-            fired |= Reason::PoseLost.bit();
+            fired.insert(Reason::PoseLost);
             v = TipVelocity::ZERO;
         }
         v = Self::speed_limit(self.p.speed_max_mm_per_s, v, &mut fired);
@@ -55,10 +55,10 @@ impl Supervisor {
     }
 
     /// Stale data (ramp to zero, then retract) and low quality (hold).
-    fn data_rules(&mut self, now_s: f64, mut v: TipVelocity, fired: &mut u8) -> TipVelocity {
+    fn data_rules(&mut self, now_s: f64, mut v: TipVelocity, fired: &mut ReasonSet) -> TipVelocity {
         let age = now_s - self.last_valid_t_s;
         if age > self.p.retract_after_s {
-            *fired |= Reason::Retract.bit();
+            fired.insert(Reason::Retract);
             let z = self.robot_z_um.unwrap_or(0.0);
             let from = *self.retract_from_z_um.get_or_insert(z);
             // Upward is negative z.
@@ -71,7 +71,7 @@ impl Supervisor {
                 TipVelocity::ZERO
             };
         } else if age > self.p.stale_s {
-            *fired |= Reason::Stale.bit();
+            fired.insert(Reason::Stale);
             // Ramp the command down to zero over `stale_ramp_s`.
             let f = if self.p.stale_ramp_s > 0.0 {
                 (1.0 - (age - self.p.stale_s) / self.p.stale_ramp_s).clamp(0.0, 1.0)
@@ -81,7 +81,7 @@ impl Supervisor {
             v.vz_mm_per_s *= f;
             v.vx_mm_per_s *= f;
         } else if self.bad_scans > self.p.coast_scans {
-            *fired |= Reason::LowQuality.bit();
+            fired.insert(Reason::LowQuality);
             v = TipVelocity::ZERO;
         }
         v
@@ -90,7 +90,7 @@ impl Supervisor {
     /// Caps a downward command so that the tip stays above the no-go depth
     /// over the horizon, under the worst-case retinal motion; drives it
     /// back up where it may be beyond.
-    fn no_go_depth(&self, now_s: f64, mut v: TipVelocity, fired: &mut u8) -> TipVelocity {
+    fn no_go_depth(&self, now_s: f64, mut v: TipVelocity, fired: &mut ReasonSet) -> TipVelocity {
         let (Some(f), Some(z)) = (self.fix, self.robot_z_um) else {
             return v;
         };
@@ -136,7 +136,7 @@ impl Supervisor {
         };
         let cap = vmax_down_um.max(floor);
         if vz_um > cap && depth_worst > -50.0 {
-            *fired |= Reason::NoGoDepth.bit();
+            fired.insert(Reason::NoGoDepth);
             v.vz_mm_per_s = cap / UM_PER_MM;
             v.vx_mm_per_s = 0.0;
         }
@@ -144,9 +144,9 @@ impl Supervisor {
     }
 
     /// Clamps each axis to `vmax` (mm/s).
-    fn speed_limit(vmax: f64, mut v: TipVelocity, fired: &mut u8) -> TipVelocity {
+    fn speed_limit(vmax: f64, mut v: TipVelocity, fired: &mut ReasonSet) -> TipVelocity {
         if v.vz_mm_per_s.abs() > vmax || v.vx_mm_per_s.abs() > vmax {
-            *fired |= Reason::SpeedLimit.bit();
+            fired.insert(Reason::SpeedLimit);
             v.vz_mm_per_s = v.vz_mm_per_s.clamp(-vmax, vmax);
             v.vx_mm_per_s = v.vx_mm_per_s.clamp(-vmax, vmax);
         }
@@ -161,7 +161,13 @@ impl Supervisor {
     /// last command; the tick after it would otherwise be clipped, 208
     /// times in physio-seated seed 15). It accumulates over at most
     /// `ACCEL_WINDOW_S`, so a long hold licenses no step.
-    fn accel_limit(&self, now_s: f64, dt: f64, mut v: TipVelocity, fired: &mut u8) -> TipVelocity {
+    fn accel_limit(
+        &self,
+        now_s: f64,
+        dt: f64,
+        mut v: TipVelocity,
+        fired: &mut ReasonSet,
+    ) -> TipVelocity {
         let dt_acc = if self.last_change_t_s.is_finite() {
             dt.max((now_s - self.last_change_t_s).clamp(0.0, ACCEL_WINDOW_S))
         } else {
@@ -170,18 +176,12 @@ impl Supervisor {
         if dt_acc > 0.0 {
             let dv = self.p.accel_max_mm_per_s2 * dt_acc;
             let (lz, lx) = (self.last_cmd.vz_mm_per_s, self.last_cmd.vx_mm_per_s);
-            let safety = *fired
-                & (Reason::Stale.bit()
-                    | Reason::Retract.bit()
-                    | Reason::LowQuality.bit()
-                    | Reason::NoGoDepth.bit()
-                    | Reason::PoseLost.bit())
-                != 0;
+            let safety = fired.intersects(ReasonSet::SAFETY);
             if !safety
                 && ((v.vz_mm_per_s - lz).abs() > dv + 1e-12
                     || (v.vx_mm_per_s - lx).abs() > dv + 1e-12)
             {
-                *fired |= Reason::AccelLimit.bit();
+                fired.insert(Reason::AccelLimit);
                 v.vz_mm_per_s = v.vz_mm_per_s.clamp(lz - dv, lz + dv);
                 v.vx_mm_per_s = v.vx_mm_per_s.clamp(lx - dv, lx + dv);
             }
@@ -190,12 +190,9 @@ impl Supervisor {
     }
 
     /// Counts each rule once per episode: when it becomes active.
-    fn count_episodes(&mut self, fired: u8) {
-        let new = fired & !self.active;
-        for r in Reason::ALL {
-            if new & r.bit() != 0 {
-                self.counts[r as usize] += 1;
-            }
+    fn count_episodes(&mut self, fired: ReasonSet) {
+        for r in fired.without(self.active).iter() {
+            self.counts[r as usize] += 1;
         }
         self.active = fired;
     }

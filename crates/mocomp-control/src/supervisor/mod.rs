@@ -35,7 +35,7 @@ mod scan;
 mod tests;
 
 pub use params::SupervisorParams;
-pub use reason::Reason;
+pub use reason::{Reason, ReasonSet};
 
 use crate::ControlError;
 use mocomp_core::TipVelocity;
@@ -75,7 +75,7 @@ pub struct Supervisor {
     /// When the command last changed value.
     last_change_t_s: f64,
     retract_from_z_um: Option<f64>,
-    active: u8,
+    active: ReasonSet,
     counts: [u64; 8],
     robot_z_um: Option<f64>,
     /// When the last robot position arrived.
@@ -99,7 +99,7 @@ impl Supervisor {
             last_t_s: f64::NAN,
             last_change_t_s: f64::NAN,
             retract_from_z_um: None,
-            active: 0,
+            active: ReasonSet::EMPTY,
             counts: [0; 8],
             robot_z_um: None,
             last_pose_t_s: start_s,
@@ -116,12 +116,5 @@ impl Supervisor {
     /// Total interventions (episodes).
     pub fn total(&self) -> u64 {
         self.counts.iter().sum()
-    }
-
-    /// The reasons encoded in a `fired` bit set.
-    pub fn reasons(fired: u8) -> impl Iterator<Item = Reason> {
-        Reason::ALL
-            .into_iter()
-            .filter(move |r| fired & r.bit() != 0)
     }
 }

@@ -46,18 +46,18 @@ fn stale_data_ramps_to_zero_then_retracts() {
     let mut s = Supervisor::new(p, 0.0).unwrap();
     s.on_scan(0.0, &scan(0.0, 3000, None), robot(0.0, 0.0));
     let (v, f) = s.filter(0.2, DOWN, robot(0.2, 0.0));
-    assert_eq!((v, f), (DOWN, 0));
+    assert_eq!((v, f), (DOWN, ReasonSet::EMPTY));
     let (v, f) = s.filter(0.45, DOWN, robot(0.45, 0.0));
     assert!(
         (v.vz_mm_per_s - 0.05).abs() < 1e-9,
         "half-way down the ramp: {v:?}"
     );
-    assert!(Supervisor::reasons(f).any(|r| r == Reason::Stale));
+    assert!(f.contains(Reason::Stale));
     let (v, _) = s.filter(0.7, DOWN, robot(0.7, 0.0));
     assert_eq!(v, TipVelocity::ZERO);
     let (v, f) = s.filter(1.1, DOWN, robot(1.1, 0.0));
     assert!(v.vz_mm_per_s < 0.0, "retracts upward: {v:?}");
-    assert!(Supervisor::reasons(f).any(|r| r == Reason::Retract));
+    assert!(f.contains(Reason::Retract));
     // Retracted far enough: holds.
     let (v, _) = s.filter(2.5, DOWN, robot(2.5, -301.0));
     assert_eq!(v, TipVelocity::ZERO);
@@ -75,7 +75,7 @@ fn a_pose_that_stops_arriving_holds_the_robot() {
     let mut t = 0.0;
     s.on_scan(t, &scan(t, 3000, None), robot(t, 0.0));
     let (v, f) = s.filter(0.05, DOWN, robot(0.05, 0.0));
-    assert_eq!((v, f), (DOWN, 0));
+    assert_eq!((v, f), (DOWN, ReasonSet::EMPTY));
     // Scans keep coming, the pose stops.
     for _ in 0..6 {
         t += 0.1;
@@ -83,7 +83,7 @@ fn a_pose_that_stops_arriving_holds_the_robot() {
         let (v, f) = s.filter(t, DOWN, None);
         if t - 0.05 > 0.3 + 1e-9 {
             assert_eq!(v, TipVelocity::ZERO, "holds at t = {t}");
-            assert!(Supervisor::reasons(f).any(|r| r == Reason::PoseLost));
+            assert!(f.contains(Reason::PoseLost));
         } else {
             assert_eq!(v, DOWN, "still within the timeout at t = {t}");
         }
@@ -115,11 +115,20 @@ fn an_unchanged_resend_does_not_restart_the_acceleration_clock() {
     };
     let mut s = Supervisor::new(SupervisorParams::default(), 0.0).unwrap();
     s.on_scan(0.0, &scan(0.0, 3000, None), robot(0.0, 0.0));
-    assert_eq!(s.filter(0.0, TipVelocity::ZERO, robot(0.0, 0.0)).1, 0);
+    assert_eq!(
+        s.filter(0.0, TipVelocity::ZERO, robot(0.0, 0.0)).1,
+        ReasonSet::EMPTY
+    );
     // A scan 5 ms later re-sends zero; the tick 10 ms after the last
     // change may change the command by 6 mm/s^2 x 10 ms = 0.06 mm/s.
-    assert_eq!(s.filter(0.005, TipVelocity::ZERO, robot(0.005, 0.0)).1, 0);
-    assert_eq!(s.filter(0.01, step, robot(0.01, 0.0)), (step, 0));
+    assert_eq!(
+        s.filter(0.005, TipVelocity::ZERO, robot(0.005, 0.0)).1,
+        ReasonSet::EMPTY
+    );
+    assert_eq!(
+        s.filter(0.01, step, robot(0.01, 0.0)),
+        (step, ReasonSet::EMPTY)
+    );
     // After a long hold only the window counts: 6 x 0.01 = 0.06 mm/s.
     let big = TipVelocity {
         vx_mm_per_s: 0.0,
@@ -131,7 +140,7 @@ fn an_unchanged_resend_does_not_restart_the_acceleration_clock() {
         s.filter(t, step, robot(t, 0.0));
     }
     let (v, f) = s.filter(1.02, big, robot(1.02, 0.0));
-    assert!(Supervisor::reasons(f).any(|r| r == Reason::AccelLimit));
+    assert!(f.contains(Reason::AccelLimit));
     assert!((v.vz_mm_per_s - (0.05 + 6.0 * 0.01)).abs() < 1e-9, "{v:?}");
 }
 
@@ -226,7 +235,7 @@ fn a_tip_out_of_view_above_a_moving_retina_is_not_frozen() {
         vz_mm_per_s: -0.05,
     };
     let (v, f) = s.filter(t + 0.11, up, robot(t + 0.11, 0.0));
-    assert_eq!((v, f), (up, 0));
+    assert_eq!((v, f), (up, ReasonSet::EMPTY));
 }
 
 #[test]
@@ -239,7 +248,7 @@ fn limits_and_non_finite() {
     };
     let (v, f) = s.filter(0.0, fast, robot(0.0, 0.0));
     assert_eq!(v.vz_mm_per_s, 1.0);
-    assert!(Supervisor::reasons(f).any(|r| r == Reason::SpeedLimit));
+    assert!(f.contains(Reason::SpeedLimit));
     let (v, f) = s.filter(
         0.01,
         TipVelocity {
@@ -249,7 +258,7 @@ fn limits_and_non_finite() {
         robot(0.01, 0.0),
     );
     assert!((v.vz_mm_per_s - 0.94).abs() < 1e-9, "{v:?}");
-    assert!(Supervisor::reasons(f).any(|r| r == Reason::AccelLimit));
+    assert!(f.contains(Reason::AccelLimit));
     let (v, f) = s.filter(
         0.02,
         TipVelocity {
@@ -259,7 +268,7 @@ fn limits_and_non_finite() {
         robot(0.02, 0.0),
     );
     assert!(v.is_finite());
-    assert!(Supervisor::reasons(f).any(|r| r == Reason::NonFinite));
+    assert!(f.contains(Reason::NonFinite));
 }
 
 #[test]
@@ -290,4 +299,21 @@ fn bad_parameters_are_named() {
         let e = Supervisor::new(p, 0.0).unwrap_err().to_string();
         assert!(e.contains(name), "{e}");
     }
+}
+
+/// A set of reasons reads as the node publishes it: `ok`, or the rules'
+/// names in report order; `without` gives the rules that just fired.
+#[test]
+fn reason_sets_name_their_rules() {
+    assert_eq!(ReasonSet::EMPTY.to_string(), "ok");
+    let s: ReasonSet = [Reason::SpeedLimit, Reason::Stale].into_iter().collect();
+    assert_eq!(s.to_string(), "stale_data,speed_limit");
+    assert!(s.contains(Reason::Stale) && !s.contains(Reason::Retract));
+    assert!(s.intersects(ReasonSet::SAFETY));
+    let only_speed: ReasonSet = [Reason::SpeedLimit].into_iter().collect();
+    assert_eq!(
+        s.without(only_speed).iter().collect::<Vec<_>>(),
+        [Reason::Stale]
+    );
+    assert!(!only_speed.intersects(ReasonSet::SAFETY));
 }
