@@ -21,9 +21,10 @@ pub struct RosOpts {
     #[arg(long)]
     image_topic: Option<String>,
     /// Use the CRTK names and types: `servo_cv` (TwistStamped) for commands,
-    /// `measured_cp` (PoseStamped) for the pose.
-    #[arg(long)]
-    crtk: bool,
+    /// `measured_cp` (PoseStamped) for the pose (`--crtk=false` undoes a
+    /// hardware file's `crtk = true`).
+    #[arg(long, num_args = 0..=1, default_missing_value = "true", require_equals = true)]
+    crtk: Option<bool>,
     /// Robot pose topic (default: /eye_robot/FrameEE, `geometry_msgs/Transform`
     /// in mm; with --crtk: measured_cp).
     #[arg(long)]
@@ -53,7 +54,9 @@ impl RosOpts {
         if let Some(t) = &self.image_topic {
             link.image_topic.clone_from(t);
         }
-        link.crtk |= self.crtk;
+        if let Some(c) = self.crtk {
+            link.crtk = c;
+        }
         if self.pose_topic.is_some() {
             link.pose_topic.clone_from(&self.pose_topic);
         }
@@ -104,7 +107,9 @@ pub struct NodeArgs {
     /// B-scan, only there.
     #[arg(long)]
     min_frame_gap: Option<f64>,
-    /// A B5-scan older than this when complete is stale and ignored (s; default 1).
+    /// Data older than this when it could be used is stale and dropped (s;
+    /// default 1): each B-scan on arrival when B-scans stream, a whole
+    /// B5-scan when complete otherwise.
     #[arg(long)]
     stale_after: Option<f64>,
     /// mono16 B-scans: shift right by this many bits to get 8-bit intensities

@@ -278,7 +278,8 @@ impl CommandLoop {
     /// Whether a between-scan command is due at `t` (advances the schedule).
     pub fn tick_due(&mut self, t: f64) -> bool {
         match self.tick_period_s {
-            Some(tp) if t + 1e-9 >= self.next_tick_s => {
+            // A time that is not finite is never due (and cannot loop).
+            Some(tp) if t.is_finite() && t + 1e-9 >= self.next_tick_s => {
                 while self.next_tick_s <= t + 1e-9 {
                     self.next_tick_s += tp;
                 }

@@ -80,7 +80,8 @@ pub struct StepReport {
 }
 
 /// The loop of one trial: a [`CommandLoop`] and the arrivals on their way
-/// to it. Nothing is allocated per scan once the queues have grown.
+/// to it. Nothing is allocated per scan once the queues have grown, unless
+/// an observer is active (a recorder: its events are built then).
 pub struct Driver {
     trial: usize,
     lp: CommandLoop,
@@ -117,13 +118,22 @@ impl Driver {
     }
 
     /// A B-scan's sample is on its way (in the order of acquisition).
-    pub fn push_bscan(&mut self, a: BscanArrival) {
+    /// An arrival time that is not a number is due at once (it must not
+    /// block what comes after it).
+    pub fn push_bscan(&mut self, mut a: BscanArrival) {
+        if a.at_s.is_nan() {
+            a.at_s = f64::NEG_INFINITY;
+        }
         self.bscans.push_back(a);
     }
 
     /// A measured B5-scan is on its way (in the order of acquisition). Its
     /// own B-scans' samples reach the controller no later than it does.
-    pub fn push_scan(&mut self, a: ScanArrival) {
+    /// An arrival time that is not a number is due at once.
+    pub fn push_scan(&mut self, mut a: ScanArrival) {
+        if a.at_s.is_nan() {
+            a.at_s = f64::NEG_INFINITY;
+        }
         let seq = a.measured.measurement.seq;
         for e in self.bscans.iter_mut().filter(|e| e.seq == seq) {
             e.at_s = e.at_s.min(a.at_s);
@@ -355,11 +365,13 @@ impl Driver {
     /// New interventions go to the observer and the adapter's log.
     fn report_fired(&mut self, obs: &mut dyn LoopObserver) -> Result<(), LoopError> {
         for f in self.fired.drain(..) {
-            obs.event(&LoopEvent::Supervisor {
-                trial: self.trial,
-                t_s: f.t_s,
-                reason: f.reason.to_string(),
-            })?;
+            if obs.active() {
+                obs.event(&LoopEvent::Supervisor {
+                    trial: self.trial,
+                    t_s: f.t_s,
+                    reason: f.reason.to_string(),
+                })?;
+            }
             self.interventions.push(f);
         }
         Ok(())

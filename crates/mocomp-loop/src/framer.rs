@@ -10,7 +10,9 @@
 //!
 //! Frames are told apart by their stamps: B-scans follow each other every
 //! B-scan time, frames after a fly-back. Stale data (older than
-//! `stale_after_s` when it could be used) is dropped, never queued.
+//! `stale_after_s` when it could be used) is dropped, never queued. Every
+//! B5-scan begun gets the next sequence number, so a dropped one leaves a
+//! gap in the numbers a recording shows.
 
 use crate::LoopError;
 
@@ -226,12 +228,6 @@ impl Framer {
         self.have = 0;
         self.aligned = false;
         self.last_s = last_s;
-    }
-
-    /// The adapter could not take the B5-scan under way (no buffer free):
-    /// its remaining B-scans are not grouped, the next frame's are.
-    pub fn abandon(&mut self) {
-        self.have = 0;
     }
 }
 

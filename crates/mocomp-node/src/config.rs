@@ -160,7 +160,8 @@ impl RosLink {
     pub fn validate(&self) -> Result<(), NodeError> {
         if !(self.connect_timeout_s.is_finite() && self.connect_timeout_s >= 0.0) {
             return Err(NodeError::Config(
-                "--connect-timeout must be a non-negative number of seconds".into(),
+                "ros.connect_timeout_s (--connect-timeout) must be a non-negative number of seconds"
+                    .into(),
             ));
         }
         Ok(())
@@ -178,9 +179,11 @@ pub struct NodeConfig {
 }
 
 impl NodeConfig {
-    /// Parses the hardware sections from TOML (unknown keys are errors).
+    /// Parses the hardware sections from TOML (unknown keys are errors;
+    /// the values are checked by [`Self::validate`], once whatever
+    /// overrides them is applied).
     pub fn from_toml(text: &str) -> Result<Self, NodeError> {
-        toml_like(text)
+        toml::from_str(text).map_err(|e| NodeError::Config(format!("malformed node config: {e}")))
     }
 
     /// Checks every value; the message names it.
@@ -189,18 +192,30 @@ impl NodeConfig {
         let bad = |m: String| Err(NodeError::Config(m));
         if self.robot.z_sign != 1.0 && self.robot.z_sign != -1.0 {
             return bad(format!(
-                "--z-sign must be 1 or -1, got {}",
+                "robot.z_sign (--z-sign) must be 1 or -1, got {}",
                 self.robot.z_sign
             ));
         }
         if self.oct.mono16_shift > 15 {
-            return bad("--mono16-shift must be 0..=15".into());
+            return bad("oct.mono16_shift (--mono16-shift) must be 0..=15".into());
         }
         for (name, v) in [
-            ("--max-bscan-gap", self.oct.max_bscan_gap_s),
-            ("--min-frame-gap", self.oct.min_frame_gap_s),
-            ("--stale-after", self.node.stale_after_s),
-            ("--pose-timeout", self.robot.pose_timeout_s),
+            (
+                "oct.max_bscan_gap_s (--max-bscan-gap)",
+                self.oct.max_bscan_gap_s,
+            ),
+            (
+                "oct.min_frame_gap_s (--min-frame-gap)",
+                self.oct.min_frame_gap_s,
+            ),
+            (
+                "node.stale_after_s (--stale-after)",
+                self.node.stale_after_s,
+            ),
+            (
+                "robot.pose_timeout_s (--pose-timeout)",
+                self.robot.pose_timeout_s,
+            ),
             ("oct.scan_period_s", self.oct.scan_period_s),
         ] {
             if !(v.is_finite() && v > 0.0) {
@@ -209,7 +224,9 @@ impl NodeConfig {
         }
         if let Some(d) = self.node.duration_s {
             if !(d.is_finite() && d > 0.0) {
-                return bad("--duration must be a positive number of seconds".into());
+                return bad(
+                    "node.duration_s (--duration) must be a positive number of seconds".into(),
+                );
             }
         }
         self.oct
@@ -230,13 +247,6 @@ impl NodeConfig {
     }
 }
 
-fn toml_like(text: &str) -> Result<NodeConfig, NodeError> {
-    let cfg: NodeConfig = toml::from_str(text)
-        .map_err(|e| NodeError::Config(format!("malformed node config: {e}")))?;
-    cfg.validate()?;
-    Ok(cfg)
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -246,6 +256,7 @@ mod tests {
     #[test]
     fn the_hardware_file_is_validated() {
         let c = NodeConfig::from_toml("").unwrap();
+        c.validate().unwrap();
         assert_eq!(c, NodeConfig::default());
         let c = NodeConfig::from_toml(
             "[oct]\nscan_period_s = 0.2\n[robot]\nz_sign = 1.0\n[ros]\ncrtk = true\n",
@@ -264,7 +275,10 @@ mod tests {
             ("[node]\nstale_after_s = -1.0\n", "stale-after"),
             ("[oct]\nscan_period_s = nan\n", "scan_period_s"),
         ] {
-            let e = NodeConfig::from_toml(bad).unwrap_err().to_string();
+            let e = NodeConfig::from_toml(bad)
+                .and_then(|c| c.validate())
+                .unwrap_err()
+                .to_string();
             assert!(e.contains(names), "{bad}: {e}");
         }
     }

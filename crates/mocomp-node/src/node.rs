@@ -57,6 +57,9 @@ struct RosPlant<'a> {
     vel: &'a mut VelocityOut,
     z_sign: f64,
     commands: u64,
+    /// Wall-clock times of the commands sent since the node last took them
+    /// (the latency figures: last B-scan to command).
+    sent_at_s: Vec<f64>,
 }
 
 impl Plant for RosPlant<'_> {
@@ -64,8 +67,10 @@ impl Plant for RosPlant<'_> {
         self.robot.filter(|r| t_s - r.t_s <= self.pose_timeout_s)
     }
     fn send(&mut self, _t_s: f64, v: TipVelocity) -> Result<(), LoopError> {
-        self.vel.send(v, self.z_sign, io::wall_s());
+        let now_s = io::wall_s();
+        self.vel.send(v, self.z_sign, now_s);
         self.commands += 1;
+        self.sent_at_s.push(now_s);
         Ok(())
     }
 }
@@ -121,10 +126,21 @@ pub fn run_node(
     check_loop_config(cfg)?;
     io::install_signal_handlers();
     let g = hw.oct.geometry;
-    let mut loop_cfg = cfg.loop_config();
-    loop_cfg.scan_period_s = hw.oct.scan_period_s;
-    // Over ROS the pose can stop arriving: the supervisor then holds.
-    loop_cfg.supervisor.rules.pose_timeout_s = hw.robot.pose_timeout_s;
+    if cfg.twin.geometry != g && cfg.twin.geometry != mocomp_core::ScanGeometry::default() {
+        eprintln!(
+            "warning: the config's [twin.geometry] is not the node's: the node uses [oct.geometry] of --hardware ({} A-scans x {} rows)",
+            g.a_scans, g.rows
+        );
+    }
+    // What the loop ran with, as the recording keeps it (replay rebuilds
+    // the loop from it): the hardware's geometry and scan period, and,
+    // since over ROS the pose can stop arriving, its pose time-out.
+    let mut cfg = cfg.clone();
+    cfg.twin.geometry = g;
+    cfg.twin.timing.frame_period_s = hw.oct.scan_period_s;
+    cfg.supervisor.rules.pose_timeout_s = hw.robot.pose_timeout_s;
+    let cfg = &cfg;
+    let loop_cfg = cfg.loop_config();
     let perception = Perception::new(segmenter, &g, cfg.seed);
     let controller = trial_controller(cfg, cfg.seed)?;
     let lp = CommandLoop::new(&loop_cfg, controller, None)?;
@@ -186,6 +202,7 @@ pub fn run_node(
         vel: &mut vel,
         z_sign: hw.robot.z_sign,
         commands: 0,
+        sent_at_s: Vec::with_capacity(8),
     };
     let mut counts = Counts::default();
     let mut run = NodeLoop {
@@ -328,12 +345,14 @@ impl NodeLoop<'_> {
             while let Some(done) = worker.try_done()? {
                 self.on_done(done, t, driver, worker, obs)?;
             }
+            plant.sent_at_s.clear();
             driver.deliver(t, plant, obs)?;
-            for d in driver.delivered() {
+            // Each delivered scan sent one command, in order.
+            for (d, sent_s) in driver.delivered().iter().zip(&plant.sent_at_s) {
                 let m = &d.arrival.measured.measurement;
                 counts
                     .latencies_ms
-                    .push((self.now() - d.arrival.received_s) * 1000.0);
+                    .push((sent_s - self.t0 - d.arrival.received_s) * 1000.0);
                 counts.scans_used += 1;
                 for (p, v) in [
                     (&mut state.ilm, m.ilm_median_um),

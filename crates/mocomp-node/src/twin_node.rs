@@ -52,7 +52,10 @@ impl TwinNodeSettings {
         self.ros.validate()?;
         let bad = |m: &str| Err(NodeError::Config(m.into()));
         if self.z_sign != 1.0 && self.z_sign != -1.0 {
-            return bad("--z-sign must be 1 or -1");
+            return Err(NodeError::Config(format!(
+                "--z-sign must be 1 or -1, got {}",
+                self.z_sign
+            )));
         }
         if !(self.pose_rate_hz.is_finite()
             && self.pose_rate_hz > 0.0
