@@ -112,6 +112,24 @@ pub fn check_loop_config(cfg: &ExperimentConfig) -> Result<(), NodeError> {
     Ok(())
 }
 
+/// `cfg` as the node runs it, and as its recording keeps it (replay
+/// rebuilds the loop from it): the hardware's geometry and scan period,
+/// and, since over ROS the pose can stop arriving, its pose time-out.
+fn as_run(cfg: &ExperimentConfig, hw: &NodeConfig) -> ExperimentConfig {
+    let g = hw.oct.geometry;
+    if cfg.twin.geometry != g && cfg.twin.geometry != mocomp_core::ScanGeometry::default() {
+        eprintln!(
+            "warning: the config's [twin.geometry] is not the node's: the node uses [oct.geometry] of --hardware ({} A-scans x {} rows)",
+            g.a_scans, g.rows
+        );
+    }
+    let mut cfg = cfg.clone();
+    cfg.twin.geometry = g;
+    cfg.twin.timing.frame_period_s = hw.oct.scan_period_s;
+    cfg.supervisor.rules.pose_timeout_s = hw.robot.pose_timeout_s;
+    cfg
+}
+
 /// Runs the node until SIGINT/SIGTERM or `hw.node.duration_s`: the loop of
 /// `cfg` (its task, controller, supervisor, pipeline; never its twin) on
 /// the hardware of `hw`. Records to `record`, writes statistics to `stats`.
@@ -126,20 +144,7 @@ pub fn run_node(
     check_loop_config(cfg)?;
     io::install_signal_handlers();
     let g = hw.oct.geometry;
-    if cfg.twin.geometry != g && cfg.twin.geometry != mocomp_core::ScanGeometry::default() {
-        eprintln!(
-            "warning: the config's [twin.geometry] is not the node's: the node uses [oct.geometry] of --hardware ({} A-scans x {} rows)",
-            g.a_scans, g.rows
-        );
-    }
-    // What the loop ran with, as the recording keeps it (replay rebuilds
-    // the loop from it): the hardware's geometry and scan period, and,
-    // since over ROS the pose can stop arriving, its pose time-out.
-    let mut cfg = cfg.clone();
-    cfg.twin.geometry = g;
-    cfg.twin.timing.frame_period_s = hw.oct.scan_period_s;
-    cfg.supervisor.rules.pose_timeout_s = hw.robot.pose_timeout_s;
-    let cfg = &cfg;
+    let cfg = &as_run(cfg, hw);
     let loop_cfg = cfg.loop_config();
     let perception = Perception::new(segmenter, &g, cfg.seed);
     let controller = trial_controller(cfg, cfg.seed)?;
