@@ -36,7 +36,11 @@ fn twin_pool(
 
 /// The training and validation pools (twin scenes, or labelled scans from
 /// `--data`) and their description for the model card.
-type Pools = (Vec<(BScan, LabelMap)>, Vec<(BScan, LabelMap)>, String);
+struct Pools {
+    train: Vec<(BScan, LabelMap)>,
+    val: Vec<(BScan, LabelMap)>,
+    desc: String,
+}
 
 fn training_pools(a: &TrainArgs, band: usize, cols: usize, dec: usize) -> Result<Pools> {
     let pb = crate::progress_bar(false, "rendering training scenes");
@@ -56,7 +60,7 @@ fn training_pools(a: &TrainArgs, band: usize, cols: usize, dec: usize) -> Result
                 a.val_scenes,
                 TRAIN_SEED_BASE + VAL_SEED_OFFSET
             );
-            (train, val, desc)
+            Pools { train, val, desc }
         }
         Some(root) => {
             let all = load_supervisely(root)?;
@@ -84,7 +88,7 @@ fn training_pools(a: &TrainArgs, band: usize, cols: usize, dec: usize) -> Result
                 train.len(),
                 val.len()
             );
-            (train, val, desc)
+            Pools { train, val, desc }
         }
     };
     pb.finish_and_clear();
@@ -153,7 +157,7 @@ pub fn run(a: &TrainArgs, command: &str) -> Result<()> {
         return Err(anyhow::anyhow!("the real-time mode has no band"));
     };
     let cols = 1000usize.div_ceil(dec).div_ceil(32) * 32;
-    let (train, val, desc) = training_pools(a, band, cols, dec)?;
+    let Pools { train, val, desc } = training_pools(a, band, cols, dec)?;
     // Whole-height crops: the shortest scan's rows, a multiple of the
     // strides' product.
     let full_rows = train.iter().map(|(b, _)| b.rows()).min().unwrap_or(0) / 32 * 32;

@@ -196,6 +196,13 @@ fn track_depth(outcome: &mut TrialOutcome, d: f64) {
     }
 }
 
+/// A scan the loop acted on: its sequence number and median ILM (um).
+#[derive(Debug, Clone, Copy)]
+struct ActedOn {
+    seq: u64,
+    ilm_um: Option<f64>,
+}
+
 /// One trial under way: the twin, its faults, the simulated pipeline and
 /// the loop's driver, with the trial's bookkeeping.
 struct TwinTrial {
@@ -210,8 +217,8 @@ struct TwinTrial {
     t_engage: f64,
     /// The distance errors count from (engagement, or the injection's start).
     ref_distance: f64,
-    /// The last scan acted on since the last sample: its seq and median ILM.
-    pending_event: Option<(u64, Option<f64>)>,
+    /// The last scan acted on since the last sample.
+    pending_event: Option<ActedOn>,
     outcome: TrialOutcome,
 }
 
@@ -339,7 +346,10 @@ impl TwinTrial {
                 self.outcome.insertion_time_s = t;
                 self.ref_distance = self.twin.truth().distance_um();
             }
-            self.pending_event = Some((m.seq, m.ilm_median_um));
+            self.pending_event = Some(ActedOn {
+                seq: m.seq,
+                ilm_um: m.ilm_median_um,
+            });
             out.scans.push(ScanEvent {
                 trial,
                 phase: d.phase,
@@ -382,10 +392,7 @@ impl TwinTrial {
 
     /// The time-series row at `t`.
     fn sample(&mut self, t: f64, truth: &TwinTruth) -> Sample {
-        let (seq, ilm) = self
-            .pending_event
-            .take()
-            .map_or((None, None), |(s, i)| (Some(s), i));
+        let acted = self.pending_event.take();
         let distance = truth.distance_um();
         Sample {
             trial: self.trial,
@@ -398,8 +405,8 @@ impl TwinTrial {
             distance_error_um: distance - self.ref_distance,
             relative_depth: truth.relative_depth(),
             command_mm_per_s: self.command.vz_mm_per_s,
-            scan_seq: seq,
-            ilm_measured_um: ilm,
+            scan_seq: acted.map(|a| a.seq),
+            ilm_measured_um: acted.and_then(|a| a.ilm_um),
         }
     }
 
