@@ -72,7 +72,7 @@ fn print_eval(cfg: &SegmenterConfig, e: &SegmenterEval, seed: u64) {
             arch.as_deref().unwrap_or("from model card"),
             mode
         ),
-        other => mocomp_experiment::runner::segmenter_name(other).to_string(),
+        other => other.name().to_string(),
     };
     println!(
         "{what} on {} held-out twin scenes (first {seed}):",

@@ -10,8 +10,8 @@ use mocomp_core::Rng;
 use mocomp_loop::{LoopObserver, NoObserver, Phase, Sample};
 
 pub use crate::setup::{
-    make_controller, make_insertion, place_tip, segmenter_name, trial_controller,
-    trials_and_length, BuiltinSegmenters, SegmenterFactory,
+    make_controller, make_insertion, place_tip, trial_controller, trials_and_length,
+    BuiltinSegmenters, SegmenterFactory,
 };
 
 /// Runs an experiment. `progress` receives the completed fraction.
@@ -197,7 +197,7 @@ fn empty_metrics(cfg: &ExperimentConfig) -> Metrics {
     Metrics {
         preset: cfg.name.clone(),
         controller: cfg.controller.kind_name().into(),
-        segmenter: segmenter_name(&cfg.segmenter).into(),
+        segmenter: cfg.segmenter.name().into(),
         seed: cfg.seed,
         simulated_s: 0.0,
         max_abs_error_um: 0.0,

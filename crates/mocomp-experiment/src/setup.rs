@@ -73,11 +73,6 @@ pub fn make_controller(
     }
 }
 
-/// Name of the segmenter a config selects.
-pub fn segmenter_name(cfg: &SegmenterConfig) -> &'static str {
-    cfg.name()
-}
-
 /// Number of trials and the longest a trial can last (s).
 pub fn trials_and_length(cfg: &ExperimentConfig) -> (usize, f64) {
     match &cfg.task {

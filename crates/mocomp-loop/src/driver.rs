@@ -64,7 +64,8 @@ pub struct DeliveredScan {
     pub command: TipVelocity,
     /// The insertion reached its target with it.
     pub inserted: bool,
-    /// The controller's predicted retinal displacement then (um).
+    /// The controller's predicted retinal displacement then (um), where an
+    /// observer is active or [`Driver::with_predictions`] asked for it.
     pub predicted_um: Option<f64>,
 }
 
@@ -92,6 +93,8 @@ pub struct Driver {
     /// Interventions since the adapter last took them.
     interventions: Vec<Fired>,
     delivered: Vec<DeliveredScan>,
+    /// Predict at every delivered scan even without an active observer.
+    predictions: bool,
 }
 
 impl Driver {
@@ -105,7 +108,15 @@ impl Driver {
             fired: Vec::with_capacity(8),
             interventions: Vec::with_capacity(8),
             delivered: Vec::with_capacity(4),
+            predictions: false,
         }
+    }
+
+    /// Every delivered scan carries the controller's prediction (the ROS
+    /// node publishes it); otherwise only an active observer's do.
+    pub fn with_predictions(mut self) -> Self {
+        self.predictions = true;
+        self
     }
 
     pub fn trial(&self) -> usize {
@@ -270,7 +281,11 @@ impl Driver {
         let step = self.lp.on_scan(t, m, robot, &mut |f| fired.push(f))?;
         self.report_fired(obs)?;
         plant.send(t, step.command)?;
-        let predicted_um = self.lp.controller().retina_prediction_um(t);
+        let predicted_um = if self.predictions || obs.active() {
+            self.lp.controller().retina_prediction_um(t)
+        } else {
+            None
+        };
         if obs.active() {
             obs.event(&LoopEvent::Scan {
                 trial: self.trial,

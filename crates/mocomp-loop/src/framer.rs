@@ -128,12 +128,12 @@ pub struct Admit {
 #[derive(Debug, Clone, PartialEq)]
 pub struct Framer {
     p: FramerParams,
-    /// Stamp of the last B-scan seen (frame boundaries).
+    /// Stamp of the last B-scan seen (frame boundaries; while a B5-scan
+    /// is collected, its last B-scan's).
     last_s: Option<f64>,
     aligned: bool,
-    /// B-scans of the B5-scan being collected, and its last stamp.
+    /// B-scans of the B5-scan being collected.
     have: usize,
-    group_last_s: f64,
     seq: u64,
     next_seq: u64,
 }
@@ -145,7 +145,6 @@ impl Framer {
             last_s: None,
             aligned: false,
             have: 0,
-            group_last_s: f64::NAN,
             seq: 0,
             next_seq: 0,
         }
@@ -155,8 +154,7 @@ impl Framer {
     /// `arrived_s` (same clock).
     pub fn admit(&mut self, stamp_s: f64, arrived_s: f64) -> Admit {
         let mut dropped_before = None;
-        if self.have > 0 {
-            let last = self.group_last_s;
+        if let Some(last) = self.last_s.filter(|_| self.have > 0) {
             if !(stamp_s > last && stamp_s - last <= self.p.max_bscan_gap_s) {
                 dropped_before = Some(FrameProblem::MissingBscan {
                     have: self.have,
@@ -189,7 +187,6 @@ impl Framer {
             self.next_seq += 1;
         }
         self.have += 1;
-        self.group_last_s = stamp_s;
         let complete = self.have == self.p.n_bscans;
         if complete {
             self.have = 0;

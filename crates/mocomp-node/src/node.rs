@@ -153,7 +153,7 @@ pub fn run_node(
     // them one at a time and the controller uses them.
     let stream =
         loop_cfg.pipeline.stream_bscans && perception.streams() && lp.controller().uses_bscans();
-    let mut driver = Driver::new(0, lp);
+    let mut driver = Driver::new(0, lp).with_predictions();
     let mut worker = PerceptionWorker::new(perception, &g)?;
 
     let rn = io::connect(&hw.ros, &hw.node.name)?;
