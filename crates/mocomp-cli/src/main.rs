@@ -12,6 +12,7 @@ mod replay;
 mod report;
 mod ros_args;
 mod segment;
+mod sweep;
 #[cfg(feature = "unet")]
 mod train;
 mod unet;
@@ -286,6 +287,11 @@ enum Cmd {
         #[arg(long, default_value = "docs/credibility.md")]
         out: PathBuf,
     },
+    /// Re-run experiments over parameter sets (a grid, one axis at a time,
+    /// a Latin hypercube, or sets from a file) and tabulate and plot their
+    /// figures; with the paper's experiments, which sets reproduce the
+    /// paper.
+    Sweep(Box<sweep::SweepArgs>),
     /// Train a MONAI UNet (on twin scenes by default, or on labelled scans
     /// in the authors' layout) and write safetensors + a model card.
     Train(TrainArgs),
@@ -404,6 +410,7 @@ fn dispatch(cli: Cli) -> Result<()> {
             let mut s = segmenters().make(&cfg, 0).map_err(user)?;
             segment::run(&inputs, s.as_mut(), any_size, &out)
         }
+        Cmd::Sweep(args) => sweep::run(&args),
         Cmd::Train(args) => {
             #[cfg(feature = "unet")]
             {

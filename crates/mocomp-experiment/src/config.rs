@@ -80,6 +80,11 @@ pub struct FaultConfig {
     /// Fraction of scans wrongly segmented (ILM/RPE shifted over 30..70% of
     /// the A-scans by 10..60 rows), whatever the segmenter.
     pub wrong_scan_rate: f64,
+    /// SD (rows) of a whole-frame shift of the retina labels, rounded to
+    /// whole rows and drawn per B5-scan: the frame-to-frame variability of
+    /// a segmentation of real scans (not a gross error; those are
+    /// `wrong_scan_rate`).
+    pub segmentation_jitter_rows: f64,
     /// A period without scans (per trial, from its start).
     pub blackout: Option<Blackout>,
     /// Fraction of robot velocity commands lost (the robot keeps the last).
@@ -96,6 +101,7 @@ impl FaultConfig {
         self.dropped_scan_rate > 0.0
             || self.latency_spike_rate > 0.0
             || self.wrong_scan_rate > 0.0
+            || self.segmentation_jitter_rows > 0.0
             || self.blackout.is_some()
             || self.lost_command_rate > 0.0
             || self.robot_dropout_rate > 0.0
@@ -110,6 +116,12 @@ impl FaultConfig {
         ] {
             num(n, v, 0.0, 1.0)?;
         }
+        num(
+            "faults.segmentation_jitter_rows",
+            self.segmentation_jitter_rows,
+            0.0,
+            50.0,
+        )?;
         pair("faults.latency_spike_s", self.latency_spike_s, 0.0, 60.0)?;
         pair("faults.robot_dropout_s", self.robot_dropout_s, 0.0, 60.0)?;
         if let Some(b) = self.blackout {

@@ -48,24 +48,44 @@ impl Faults {
             0.0
         }
     }
+    /// Corrupts a whole B5-scan's labels: a wrong segmentation, or else
+    /// its jitter; whether anything changed.
     pub fn wrong_scan(&mut self, labels: &mut [LabelMap]) -> bool {
         let p = self.cfg.wrong_scan_rate;
         if self.chance(p) {
             corrupt_scan(labels, &mut self.rng, &mut self.scratch);
-            true
-        } else {
-            false
+            return true;
+        }
+        let a_scans = labels.first().map_or(0, |l| l.a_scans());
+        match self.jitter(a_scans) {
+            Some(c) => {
+                for lab in labels.iter_mut() {
+                    c.apply(lab, &mut self.scratch);
+                }
+                true
+            }
+            None => false,
         }
     }
-    /// The wrong segmentation of a B5-scan streaming in (drawn at its first
+    /// The corruption of a B5-scan streaming in (drawn at its first
     /// B-scan, as [`Faults::wrong_scan`] draws it for a whole scan).
     pub fn wrong_draw(&mut self, a_scans: usize) -> Option<Corruption> {
         let p = self.cfg.wrong_scan_rate;
         if self.chance(p) {
             Corruption::draw(a_scans, &mut self.rng)
         } else {
-            None
+            self.jitter(a_scans)
         }
+    }
+    /// The frame's segmentation jitter (whole rows; none when it rounds
+    /// to zero or is off).
+    fn jitter(&mut self, a_scans: usize) -> Option<Corruption> {
+        let sd = self.cfg.segmentation_jitter_rows;
+        if sd <= 0.0 {
+            return None;
+        }
+        let shift = (sd * self.rng.normal()).round() as isize;
+        Corruption::shift_all(a_scans, shift)
     }
     pub fn lose_command(&mut self) -> bool {
         let p = self.cfg.lost_command_rate;

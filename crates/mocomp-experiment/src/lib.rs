@@ -8,12 +8,14 @@ pub mod config;
 pub mod faults;
 pub mod metrics;
 pub mod output;
+pub mod paper_fit;
 pub mod presets;
 pub mod replay;
 pub mod results;
 pub mod runner;
 pub mod scenes;
 pub mod setup;
+pub mod sweep;
 pub mod trial;
 
 pub use config::{

@@ -67,6 +67,17 @@ impl Corruption {
         Some(Self { start, span, shift })
     }
 
+    /// The retina labels of every A-scan moved by `shift_rows` (down for
+    /// positive): a whole segmentation a few rows off (`None` for no shift
+    /// or an empty map).
+    pub fn shift_all(a_scans: usize, shift_rows: isize) -> Option<Self> {
+        (a_scans > 0 && shift_rows != 0).then_some(Self {
+            start: 0,
+            span: a_scans,
+            shift: shift_rows,
+        })
+    }
+
     /// Shifts the retina labels of one map (the needle stays).
     pub fn apply(&self, lab: &mut LabelMap, scratch: &mut Vec<u8>) {
         let rows = lab.rows() as isize;

@@ -1,0 +1,717 @@
+//! `mocomp sweep`: experiments re-run over parameter sets (a grid, one
+//! axis at a time, a Latin hypercube, or sets listed in a file), seeds per
+//! set, shardable over machines; a table per set and experiment, plots per
+//! axis, and, when the five paper experiments are in the sweep, which sets
+//! reproduce the paper (`mocomp_experiment::paper_fit`).
+
+use crate::{set_controller, user, CtrlArg, SegOpts};
+use anyhow::{Context, Result};
+use clap::{Args, ValueEnum};
+use mocomp_experiment::paper_fit::{self, Role, Summary};
+use mocomp_experiment::sweep::{self, Axis, Design, Point};
+use mocomp_experiment::{ExperimentConfig, Metrics};
+use mocomp_plot::{render_png, Panel, Series, BLUE, GREEN, GREY, ORANGE, RED};
+use serde::{Deserialize, Serialize};
+use std::collections::BTreeMap;
+use std::fmt::Write as _;
+use std::path::{Path, PathBuf};
+
+/// The five paper experiments (`paper` on the command line).
+const PAPER: [&str; 5] = [
+    "paper-fig4a",
+    "paper-fig4b",
+    "paper-fig4c",
+    "paper-fig4d",
+    "paper-injection",
+];
+
+#[derive(Clone, Copy, ValueEnum, PartialEq, Eq, Debug)]
+pub(crate) enum DesignArg {
+    /// Every combination of the values.
+    Grid,
+    /// The config as is, then each axis alone.
+    OneAtATime,
+    /// A Latin hypercube over the axes' ranges (--samples sets).
+    Lhs,
+}
+
+/// `mocomp sweep` arguments.
+#[derive(Args, Debug)]
+pub(crate) struct SweepArgs {
+    /// Presets or TOML configs, comma-separated; `paper` stands for the
+    /// five paper experiments (fig4a-d and the injections).
+    #[arg(required = true, value_delimiter = ',')]
+    experiments: Vec<String>,
+    /// A swept setting: PATH=LO:HI:N or PATH=V1,V2,... (repeat for more).
+    #[arg(long = "param")]
+    params: Vec<String>,
+    /// Parameter sets from a file instead (one per line, PATH=V,PATH=V or
+    /// `defaults`; `#` starts a comment), e.g. a sweep's consistent-sets.txt.
+    #[arg(long, conflicts_with = "params")]
+    sets: Option<PathBuf>,
+    /// How the --param axes combine.
+    #[arg(long, value_enum, default_value = "one-at-a-time")]
+    design: DesignArg,
+    /// Sets of a Latin hypercube.
+    #[arg(long, default_value_t = 20)]
+    samples: usize,
+    /// Seed of the Latin hypercube's draw.
+    #[arg(long, default_value_t = 1)]
+    design_seed: u64,
+    /// Seeds per set and experiment.
+    #[arg(long, default_value_t = 3)]
+    seeds: u64,
+    /// First seed.
+    #[arg(long, default_value_t = 1)]
+    seed: u64,
+    /// Controller (default: each experiment's own).
+    #[arg(long, value_enum)]
+    controller: Option<CtrlArg>,
+    #[command(flatten)]
+    seg: SegOpts,
+    /// Simulated duration of the hold runs (s).
+    #[arg(long)]
+    duration: Option<f64>,
+    /// Run only shard K of N (`K/N`, K from 0); merge with --merge.
+    #[arg(long)]
+    shard: Option<String>,
+    /// Run nothing: aggregate the runs files already in --out.
+    #[arg(long)]
+    merge: bool,
+    /// Output folder.
+    #[arg(long, default_value = "out/sweep")]
+    out: PathBuf,
+    /// Hide the progress bar.
+    #[arg(long)]
+    quiet: bool,
+}
+
+/// What a sweep is, written to `sweep.json` so shards and merges can
+/// check they belong together.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+struct Header {
+    experiments: Vec<String>,
+    axes: Vec<Axis>,
+    design: Option<Design>,
+    points: Vec<Point>,
+    seeds: Vec<u64>,
+    controller: Option<String>,
+    segmenter: String,
+    /// The experiments' own values of each axis (the defaults' abscissa).
+    base_values: Vec<Option<f64>>,
+}
+
+/// One finished run (a line of a runs file).
+#[derive(Debug, Clone, Serialize, Deserialize)]
+struct RunRow {
+    point: usize,
+    experiment: usize,
+    seed: u64,
+    metrics: Metrics,
+}
+
+fn parse_shard(s: &str) -> Result<(usize, usize)> {
+    let bad = || user(format!("--shard `{s}`: expected K/N with 0 <= K < N"));
+    let (k, n) = s.split_once('/').ok_or_else(bad)?;
+    let (k, n): (usize, usize) = (
+        k.trim().parse().map_err(|_| bad())?,
+        n.trim().parse().map_err(|_| bad())?,
+    );
+    if n == 0 || k >= n {
+        return Err(bad());
+    }
+    Ok((k, n))
+}
+
+/// Runs the command.
+pub(crate) fn run(args: &SweepArgs) -> Result<()> {
+    if args.seeds == 0 {
+        return Err(user("--seeds must be at least 1"));
+    }
+    let shard = args.shard.as_deref().map(parse_shard).transpose()?;
+    let names: Vec<String> = args
+        .experiments
+        .iter()
+        .flat_map(|e| {
+            if e == "paper" {
+                PAPER.iter().map(|s| s.to_string()).collect()
+            } else {
+                vec![e.clone()]
+            }
+        })
+        .collect();
+    let mut bases = Vec::with_capacity(names.len());
+    for n in &names {
+        let mut c = crate::load_experiment(n)?;
+        if let Some(d) = args.duration {
+            c.duration_s = d;
+        }
+        crate::apply_segmenter(&mut c, &args.seg)?;
+        if let Some(k) = args.controller {
+            set_controller(&mut c, k);
+        }
+        c.validate().map_err(user)?;
+        bases.push(c);
+    }
+    let axes: Vec<Axis> = args
+        .params
+        .iter()
+        .map(|p| Axis::parse(p))
+        .collect::<Result<_, _>>()
+        .map_err(user)?;
+    let (design, points) = match &args.sets {
+        Some(file) => (None, read_sets(file)?),
+        None => {
+            if axes.is_empty() {
+                return Err(user(
+                    "give --param PATH=LO:HI:N (one or more) or --sets FILE",
+                ));
+            }
+            let d = match args.design {
+                DesignArg::Grid => Design::Grid,
+                DesignArg::OneAtATime => Design::OneAtATime,
+                DesignArg::Lhs => Design::Latin {
+                    samples: args.samples,
+                    seed: args.design_seed,
+                },
+            };
+            (Some(d), sweep::points(&axes, d).map_err(user)?)
+        }
+    };
+    // The axes of a sets file are the paths it sets.
+    let axes: Vec<Axis> = if args.sets.is_some() {
+        let mut paths: Vec<String> = Vec::new();
+        for p in &points {
+            for s in &p.settings {
+                if !paths.contains(&s.path) {
+                    paths.push(s.path.clone());
+                }
+            }
+        }
+        paths
+            .into_iter()
+            .map(|path| Axis {
+                values: points.iter().filter_map(|p| p.get(&path)).collect(),
+                path,
+            })
+            .collect()
+    } else {
+        axes
+    };
+    // Every set must make a valid config of every experiment.
+    let mut cfgs: Vec<(usize, usize, ExperimentConfig)> = Vec::new();
+    let seeds: Vec<u64> = (args.seed..args.seed + args.seeds).collect();
+    for (pi, p) in points.iter().enumerate() {
+        for (ei, b) in bases.iter().enumerate() {
+            let c = sweep::apply(b, p).map_err(|e| user(format!("{}: {e}", names[ei])))?;
+            for &s in &seeds {
+                let mut c = c.clone();
+                c.seed = s;
+                cfgs.push((pi, ei, c));
+            }
+        }
+    }
+    let header = Header {
+        experiments: names.clone(),
+        base_values: axes
+            .iter()
+            .map(|a| sweep::value_at(&bases[0], &a.path))
+            .collect(),
+        axes,
+        design,
+        points,
+        seeds,
+        controller: args.controller.map(|c| format!("{c:?}").to_lowercase()),
+        segmenter: bases[0].segmenter.name().to_string(),
+    };
+    std::fs::create_dir_all(&args.out)
+        .with_context(|| format!("cannot create output folder {}", args.out.display()))?;
+    let header_path = args.out.join("sweep.json");
+    match std::fs::read_to_string(&header_path) {
+        Ok(text) => {
+            let old: Header = serde_json::from_str(&text)
+                .map_err(|e| user(format!("{}: {e}", header_path.display())))?;
+            if old != header {
+                return Err(user(format!(
+                    "{} holds another sweep (other experiments, sets, seeds, controller or segmenter); use another --out",
+                    args.out.display()
+                )));
+            }
+        }
+        Err(_) if args.merge => {
+            return Err(user(format!(
+                "--merge: no sweep.json in {}",
+                args.out.display()
+            )))
+        }
+        Err(_) => std::fs::write(&header_path, serde_json::to_string_pretty(&header)? + "\n")
+            .with_context(|| format!("cannot write {}", header_path.display()))?,
+    }
+    if !args.merge {
+        let (k, n) = shard.unwrap_or((0, 1));
+        let mine: Vec<&(usize, usize, ExperimentConfig)> = cfgs
+            .iter()
+            .enumerate()
+            .filter(|(i, _)| i % n == k)
+            .map(|(_, c)| c)
+            .collect();
+        let list: Vec<ExperimentConfig> = mine.iter().map(|(_, _, c)| c.clone()).collect();
+        let (metrics, _, wall) = crate::batch::run_all(&list, |_| false, args.quiet)?;
+        let mut text = String::new();
+        for ((pi, ei, c), m) in mine.iter().zip(metrics) {
+            let row = RunRow {
+                point: *pi,
+                experiment: *ei,
+                seed: c.seed,
+                metrics: m,
+            };
+            text.push_str(&serde_json::to_string(&row)?);
+            text.push('\n');
+        }
+        let file = args.out.join(match shard {
+            Some((k, n)) => format!("runs-{k}-of-{n}.jsonl"),
+            None => "runs.jsonl".to_string(),
+        });
+        std::fs::write(&file, text).with_context(|| format!("cannot write {}", file.display()))?;
+        println!(
+            "{} runs in {wall:.0} s wall; wrote {}",
+            list.len(),
+            file.display()
+        );
+        if shard.is_some() {
+            println!("when every shard is done: the same command with --merge (no --shard)");
+            return Ok(());
+        }
+    }
+    aggregate(&header, &args.out)
+}
+
+/// The parameter sets of a sets file.
+fn read_sets(file: &Path) -> Result<Vec<Point>> {
+    let text = std::fs::read_to_string(file)
+        .map_err(|e| user(format!("cannot read {}: {e}", file.display())))?;
+    let mut out = Vec::new();
+    for (i, line) in text.lines().enumerate() {
+        let line = line.split('#').next().unwrap_or("").trim();
+        if line.is_empty() {
+            continue;
+        }
+        out.push(
+            Point::parse(line).map_err(|e| user(format!("{}:{}: {e}", file.display(), i + 1)))?,
+        );
+    }
+    if out.is_empty() {
+        return Err(user(format!("{} lists no parameter set", file.display())));
+    }
+    Ok(out)
+}
+
+/// Reads every runs file in `out` and writes the tables and plots.
+fn aggregate(h: &Header, out: &Path) -> Result<()> {
+    let mut runs: BTreeMap<(usize, usize, u64), Metrics> = BTreeMap::new();
+    let mut entries: Vec<PathBuf> = std::fs::read_dir(out)
+        .with_context(|| format!("cannot read {}", out.display()))?
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| {
+            p.file_name()
+                .and_then(|n| n.to_str())
+                .is_some_and(|n| n.starts_with("runs") && n.ends_with(".jsonl"))
+        })
+        .collect();
+    entries.sort();
+    for file in &entries {
+        let text = std::fs::read_to_string(file)
+            .with_context(|| format!("cannot read {}", file.display()))?;
+        for (i, line) in text.lines().enumerate() {
+            let r: RunRow = serde_json::from_str(line)
+                .map_err(|e| user(format!("{}:{}: {e}", file.display(), i + 1)))?;
+            if r.point >= h.points.len() || r.experiment >= h.experiments.len() {
+                return Err(user(format!(
+                    "{}:{}: a run of another sweep",
+                    file.display(),
+                    i + 1
+                )));
+            }
+            runs.insert((r.point, r.experiment, r.seed), r.metrics);
+        }
+    }
+    let expected = h.points.len() * h.experiments.len() * h.seeds.len();
+    if runs.len() < expected {
+        println!(
+            "incomplete: {} of {expected} runs are in {} (the table covers those)",
+            runs.len(),
+            out.display()
+        );
+    }
+    // Summaries per (set, experiment).
+    let mut cells: Vec<Vec<Option<Summary>>> =
+        vec![vec![None; h.experiments.len()]; h.points.len()];
+    for (pi, row) in cells.iter_mut().enumerate() {
+        for (ei, cell) in row.iter_mut().enumerate() {
+            let ms: Vec<Metrics> = h
+                .seeds
+                .iter()
+                .filter_map(|&s| runs.get(&(pi, ei, s)).cloned())
+                .collect();
+            if !ms.is_empty() {
+                *cell = Some(Summary::of(&ms));
+            }
+        }
+    }
+    let csv = table_csv(h, &cells);
+    std::fs::write(out.join("sweep.csv"), csv).context("cannot write sweep.csv")?;
+    let mut report = String::new();
+    let _ = writeln!(
+        report,
+        "{} sets x {} experiments x {} seeds ({}..={}), controller {}, segmenter {}",
+        h.points.len(),
+        h.experiments.len(),
+        h.seeds.len(),
+        h.seeds.first().copied().unwrap_or(0),
+        h.seeds.last().copied().unwrap_or(0),
+        h.controller.as_deref().unwrap_or("as configured"),
+        h.segmenter
+    );
+    let _ = writeln!(report, "median over seeds: max |e| / RMS (um)");
+    for (pi, p) in h.points.iter().enumerate() {
+        let _ = write!(report, "{:>3} {:<60}", pi, truncate(&p.label(), 60));
+        for (ei, e) in h.experiments.iter().enumerate() {
+            match &cells[pi][ei] {
+                Some(s) => {
+                    let _ = write!(
+                        report,
+                        " {}: {:.1}/{:.1}",
+                        short(e),
+                        s.max_median_um,
+                        s.rms_median_um
+                    );
+                }
+                None => {
+                    let _ = write!(report, " {}: -", short(e));
+                }
+            }
+        }
+        report.push('\n');
+    }
+    across_sets(h, &cells, &mut report);
+    region(h, &cells, out, &mut report)?;
+    for (ai, a) in h.axes.iter().enumerate() {
+        let png = axis_plot(h, ai, &cells)?;
+        let name = format!("sweep-{}.png", file_safe(&a.path));
+        std::fs::write(out.join(&name), png).with_context(|| format!("cannot write {name}"))?;
+    }
+    std::fs::write(out.join("sweep.txt"), &report).context("cannot write sweep.txt")?;
+    print!("{report}");
+    println!(
+        "wrote {0}/sweep.csv, {0}/sweep.txt and a plot per axis ({0}/sweep-*.png)",
+        out.display()
+    );
+    Ok(())
+}
+
+fn truncate(s: &str, n: usize) -> String {
+    if s.chars().count() <= n {
+        s.to_string()
+    } else {
+        s.chars().take(n - 1).collect::<String>() + "…"
+    }
+}
+
+fn short(name: &str) -> &str {
+    name.strip_prefix("paper-").unwrap_or(name)
+}
+
+fn file_safe(path: &str) -> String {
+    path.chars()
+        .map(|c| {
+            if c.is_ascii_alphanumeric() || c == '_' || c == '.' {
+                c
+            } else {
+                '_'
+            }
+        })
+        .collect()
+}
+
+fn table_csv(h: &Header, cells: &[Vec<Option<Summary>>]) -> String {
+    let mut s = String::from("set,label");
+    for a in &h.axes {
+        s.push(',');
+        s.push_str(&a.path);
+    }
+    s.push_str(",experiment,seeds,max_median_um,max_mean_um,max_worst_um,rms_median_um,rms_mean_um,rms_worst_um,abs_drift_median_um,lag_median_s,gain_median,successes_mean,vitreous_mean\n");
+    for (pi, p) in h.points.iter().enumerate() {
+        for (ei, e) in h.experiments.iter().enumerate() {
+            let Some(c) = &cells[pi][ei] else { continue };
+            let _ = write!(s, "{pi},\"{}\"", p.label());
+            for (ai, a) in h.axes.iter().enumerate() {
+                let v = p.get(&a.path).or(h.base_values[ai]);
+                let _ = write!(s, ",{}", v.map_or(String::new(), |v| format!("{v}")));
+            }
+            let opt = |v: Option<f64>| v.map_or(String::new(), |v| format!("{v:.3}"));
+            let _ = writeln!(
+                s,
+                ",{e},{},{:.3},{:.3},{:.3},{:.3},{:.3},{:.3},{:.3},{:.4},{:.4},{},{}",
+                c.seeds,
+                c.max_median_um,
+                c.max_mean_um,
+                c.max_worst_um,
+                c.rms_median_um,
+                c.rms_mean_um,
+                c.rms_worst_um,
+                c.abs_drift_median_um,
+                c.lag_median_s,
+                c.gain_median,
+                opt(c.successes_mean),
+                opt(c.vitreous_mean)
+            );
+        }
+    }
+    s
+}
+
+/// Per experiment, over the sets: the median and the worst set (mean over
+/// its seeds), the worst single run, and the predictive targets.
+fn across_sets(h: &Header, cells: &[Vec<Option<Summary>>], report: &mut String) {
+    let _ = writeln!(
+        report,
+        "\nacross the sets (each set: mean over its seeds), um:\n{:<28} {:>10} {:>10} {:>10} {:>10} {:>11} {:>11}  target (RMS/max): sets within",
+        "experiment", "max med", "max worst", "RMS med", "RMS worst", "worst run", "worst set"
+    );
+    for (ei, e) in h.experiments.iter().enumerate() {
+        let col: Vec<(usize, &Summary)> = cells
+            .iter()
+            .enumerate()
+            .filter_map(|(pi, r)| r[ei].as_ref().map(|s| (pi, s)))
+            .collect();
+        if col.is_empty() {
+            continue;
+        }
+        let maxes: Vec<f64> = col.iter().map(|(_, s)| s.max_mean_um).collect();
+        let rmss: Vec<f64> = col.iter().map(|(_, s)| s.rms_mean_um).collect();
+        let worst_run = col
+            .iter()
+            .map(|(_, s)| s.max_worst_um)
+            .fold(f64::NAN, f64::max);
+        let (worst_set, _) = col
+            .iter()
+            .max_by(|a, b| a.1.max_mean_um.total_cmp(&b.1.max_mean_um))
+            .map(|(pi, s)| (*pi, s.max_mean_um))
+            .unwrap_or((0, f64::NAN));
+        let target = match paper_fit::predictive_target(e) {
+            Some((rms, max)) if h.controller.as_deref() == Some("predictive") => {
+                let ok = col
+                    .iter()
+                    .filter(|(_, s)| s.rms_mean_um <= rms && s.max_mean_um <= max)
+                    .count();
+                format!("  {rms}/{max}: {ok} of {}", col.len())
+            }
+            _ => String::new(),
+        };
+        let _ = writeln!(
+            report,
+            "{:<28} {:>10.2} {:>10.2} {:>10.2} {:>10.2} {:>11.2} {:>11}{target}",
+            e,
+            paper_fit::median(&maxes),
+            maxes.iter().copied().fold(f64::NAN, f64::max),
+            paper_fit::median(&rmss),
+            rmss.iter().copied().fold(f64::NAN, f64::max),
+            worst_run,
+            worst_set
+        );
+    }
+}
+
+/// The paper criterion per set, when the five paper experiments are in
+/// the sweep: `region.csv`, `consistent-sets.txt` and a summary.
+fn region(
+    h: &Header,
+    cells: &[Vec<Option<Summary>>],
+    out: &Path,
+    report: &mut String,
+) -> Result<()> {
+    let roles: Vec<Option<Role>> = h.experiments.iter().map(|e| Role::of(e)).collect();
+    if Role::ALL.iter().any(|r| !roles.contains(&Some(*r))) {
+        return Ok(());
+    }
+    let mut csv = String::new();
+    let mut consistent = Vec::new();
+    let mut hold_consistent = Vec::new();
+    let mut fails: BTreeMap<String, usize> = BTreeMap::new();
+    let mut closest: Vec<(usize, usize)> = Vec::new();
+    for (pi, p) in h.points.iter().enumerate() {
+        let by_role: Vec<(Role, Summary)> = roles
+            .iter()
+            .zip(&cells[pi])
+            .filter_map(|(r, c)| Some(((*r)?, c.clone()?)))
+            .collect();
+        let Some(checks) = paper_fit::checks(&by_role) else {
+            continue;
+        };
+        if csv.is_empty() {
+            csv.push_str("set,label");
+            for c in &checks {
+                let _ = write!(csv, ",{0},{0}_pass", c.name);
+            }
+            csv.push_str(",passed,hold_consistent,consistent\n");
+        }
+        let passed = checks.iter().filter(|c| c.pass).count();
+        let _ = write!(csv, "{pi},\"{}\"", p.label());
+        for c in &checks {
+            let _ = write!(csv, ",{:.4},{}", c.twin, c.pass);
+            if !c.pass {
+                *fails.entry(c.name.clone()).or_default() += 1;
+            }
+        }
+        let all = passed == checks.len();
+        let hold = checks
+            .iter()
+            .all(|c| c.pass || c.name == paper_fit::INJECTION_CHECK);
+        let _ = writeln!(csv, ",{passed},{hold},{all}");
+        if all {
+            consistent.push(pi);
+        }
+        if hold {
+            hold_consistent.push(pi);
+        }
+        closest.push((checks.len() - passed, pi));
+    }
+    if csv.is_empty() {
+        return Ok(());
+    }
+    std::fs::write(out.join("region.csv"), &csv).context("cannot write region.csv")?;
+    let mut sets = String::from(
+        "# parameter sets that reproduce every paper observation (mocomp_experiment::paper_fit)\n",
+    );
+    for &pi in &consistent {
+        let _ = writeln!(sets, "{}", h.points[pi].label());
+    }
+    std::fs::write(out.join("consistent-sets.txt"), sets)
+        .context("cannot write consistent-sets.txt")?;
+    let mut sets = String::from("# parameter sets that reproduce every hold-run observation of the paper (all but the injections' success count)\n");
+    for &pi in &hold_consistent {
+        let _ = writeln!(sets, "{}", h.points[pi].label());
+    }
+    std::fs::write(out.join("hold-consistent-sets.txt"), sets)
+        .context("cannot write hold-consistent-sets.txt")?;
+    let _ = writeln!(
+        report,
+        "\npaper criterion: {} of {} sets reproduce every observation (consistent-sets.txt); {} every hold-run one (hold-consistent-sets.txt); per check: region.csv",
+        consistent.len(),
+        closest.len(),
+        hold_consistent.len()
+    );
+    let _ = writeln!(report, "checks failed, by how many sets:");
+    let mut f: Vec<(&String, &usize)> = fails.iter().collect();
+    f.sort_by(|a, b| b.1.cmp(a.1).then(a.0.cmp(b.0)));
+    for (name, n) in f {
+        let _ = writeln!(report, "  {name:<22} {n}");
+    }
+    closest.sort();
+    let _ = writeln!(report, "closest sets (checks failed, set, parameters):");
+    for (nf, pi) in closest.iter().take(5) {
+        let _ = writeln!(report, "  {nf}  {pi:>3}  {}", h.points[*pi].label());
+    }
+    Ok(())
+}
+
+/// One plot per axis: median over seeds of max |e|, |drift|, lag and gain
+/// against the axis's value, a line per experiment. One-at-a-time sets
+/// give the curve through the experiments' own value; other designs are
+/// binned (medians of the sets in each of up to 6 bins).
+fn axis_plot(h: &Header, ai: usize, cells: &[Vec<Option<Summary>>]) -> Result<Vec<u8>> {
+    const COLORS: [[u8; 3]; 6] = [ORANGE, BLUE, GREEN, RED, GREY, [148, 103, 189]];
+    let a = &h.axes[ai];
+    let oat = h.design == Some(Design::OneAtATime);
+    let metrics: [(&str, fn(&Summary) -> f64); 4] = [
+        ("max |e| (um), median of seeds", |s| s.max_median_um),
+        ("|drift| (um)", |s| s.abs_drift_median_um),
+        ("phase lag (s)", |s| s.lag_median_s),
+        ("tracking gain", |s| s.gain_median),
+    ];
+    let mut panels = Vec::new();
+    for (mi, (mname, f)) in metrics.iter().enumerate() {
+        let mut series = Vec::new();
+        for (ei, e) in h.experiments.iter().enumerate() {
+            let mut pts: Vec<(f64, f64)> = Vec::new();
+            for (pi, p) in h.points.iter().enumerate() {
+                let Some(c) = &cells[pi][ei] else { continue };
+                let x = if oat {
+                    // This axis's sets, and the defaults at the own value.
+                    match (p.settings.len(), p.get(&a.path)) {
+                        (1, Some(v)) => Some(v),
+                        (0, _) => h.base_values[ai],
+                        _ => None,
+                    }
+                } else {
+                    p.get(&a.path).or(h.base_values[ai])
+                };
+                if let Some(x) = x {
+                    pts.push((x, f(c)));
+                }
+            }
+            let pts = binned(pts);
+            if pts.is_empty() {
+                continue;
+            }
+            series.push(Series {
+                label: short(e).to_string(),
+                color: COLORS[ei % COLORS.len()],
+                x: pts.iter().map(|p| p.0).collect(),
+                y: pts.iter().map(|p| p.1).collect(),
+                width: 2,
+            });
+        }
+        panels.push(Panel {
+            title: if mi == 0 {
+                format!(
+                    "{} - {} - {} seeds per set{}",
+                    a.path,
+                    h.controller.as_deref().unwrap_or("configured controller"),
+                    h.seeds.len(),
+                    if oat { "" } else { " (binned)" }
+                )
+            } else {
+                String::new()
+            },
+            x_label: a.path.clone(),
+            y_label: mname.to_string(),
+            series,
+        });
+    }
+    Ok(render_png(&panels, 1100, 1200)?)
+}
+
+/// Medians of y per distinct x (at most 12), else per one of 6 equal bins.
+fn binned(mut pts: Vec<(f64, f64)>) -> Vec<(f64, f64)> {
+    pts.retain(|p| p.0.is_finite() && p.1.is_finite());
+    pts.sort_by(|a, b| a.0.total_cmp(&b.0));
+    let mut xs: Vec<f64> = pts.iter().map(|p| p.0).collect();
+    xs.dedup();
+    let groups: Vec<(f64, Vec<f64>)> = if xs.len() <= 12 {
+        xs.iter()
+            .map(|&x| (x, pts.iter().filter(|p| p.0 == x).map(|p| p.1).collect()))
+            .collect()
+    } else {
+        let (lo, hi) = (xs[0], xs[xs.len() - 1]);
+        (0..6)
+            .map(|b| {
+                let (l, r) = (
+                    lo + (hi - lo) * b as f64 / 6.0,
+                    lo + (hi - lo) * (b + 1) as f64 / 6.0,
+                );
+                let ys = pts
+                    .iter()
+                    .filter(|p| p.0 >= l && (p.0 < r || (b == 5 && p.0 <= r)))
+                    .map(|p| p.1)
+                    .collect();
+                (0.5 * (l + r), ys)
+            })
+            .collect()
+    };
+    groups
+        .into_iter()
+        .filter(|(_, ys)| !ys.is_empty())
+        .map(|(x, ys)| (x, paper_fit::median(&ys)))
+        .collect()
+}
