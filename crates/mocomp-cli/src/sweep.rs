@@ -249,33 +249,22 @@ pub(crate) fn run(args: &SweepArgs) -> Result<()> {
     }
     if !args.merge {
         let (k, n) = shard.unwrap_or((0, 1));
-        let mine: Vec<&(usize, usize, ExperimentConfig)> = cfgs
-            .iter()
-            .enumerate()
-            .filter(|(i, _)| i % n == k)
-            .map(|(_, c)| c)
-            .collect();
-        let list: Vec<ExperimentConfig> = mine.iter().map(|(_, _, c)| c.clone()).collect();
-        let (metrics, _, wall) = crate::batch::run_all(&list, |_| false, args.quiet)?;
-        let mut text = String::new();
-        for ((pi, ei, c), m) in mine.iter().zip(metrics) {
-            let row = RunRow {
-                point: *pi,
-                experiment: *ei,
-                seed: c.seed,
-                metrics: m,
-            };
-            text.push_str(&serde_json::to_string(&row)?);
-            text.push('\n');
-        }
         let file = args.out.join(match shard {
             Some((k, n)) => format!("runs-{k}-of-{n}.jsonl"),
             None => "runs.jsonl".to_string(),
         });
-        std::fs::write(&file, text).with_context(|| format!("cannot write {}", file.display()))?;
+        // Runs already in the file (an interrupted sweep) are not redone.
+        let done = read_runs(&[file.clone()])?;
+        let mine: Vec<&(usize, usize, ExperimentConfig)> = cfgs
+            .iter()
+            .enumerate()
+            .filter(|(i, (pi, ei, c))| i % n == k && !done.contains_key(&(*pi, *ei, c.seed)))
+            .map(|(_, c)| c)
+            .collect();
+        let (ran, wall) = run_appending(&mine, &file, args.quiet)?;
         println!(
-            "{} runs in {wall:.0} s wall; wrote {}",
-            list.len(),
+            "{ran} runs in {wall:.0} s wall ({} were there already); wrote {}",
+            done.len(),
             file.display()
         );
         if shard.is_some() {
@@ -284,6 +273,81 @@ pub(crate) fn run(args: &SweepArgs) -> Result<()> {
         }
     }
     aggregate(&header, &args.out)
+}
+
+/// Runs `jobs` on the machine's cores, appending each finished run to
+/// `file` as one line (so an interrupted sweep keeps what it did); the
+/// number run and the wall time.
+fn run_appending(
+    jobs: &[&(usize, usize, ExperimentConfig)],
+    file: &Path,
+    quiet: bool,
+) -> Result<(usize, f64)> {
+    use std::io::Write as _;
+    use std::sync::Mutex;
+    let sink = std::fs::OpenOptions::new()
+        .create(true)
+        .append(true)
+        .open(file)
+        .with_context(|| format!("cannot open {}", file.display()))?;
+    let sink = Mutex::new(sink);
+    let failures: Mutex<Vec<String>> = Mutex::new(Vec::new());
+    let pb = crate::progress_bar(quiet, &format!("{} runs", jobs.len()));
+    pb.set_length(jobs.len() as u64);
+    let t0 = std::time::Instant::now();
+    mocomp_core::parallel_for_each(jobs.to_vec(), 2, |(pi, ei, c)| {
+        let line = mocomp_experiment::run_with(c, crate::segmenters(), &mut |_| {})
+            .map_err(|e| format!("set {pi}, {} seed {}: {e}", c.name, c.seed))
+            .and_then(|r| {
+                serde_json::to_string(&RunRow {
+                    point: *pi,
+                    experiment: *ei,
+                    seed: c.seed,
+                    metrics: r.metrics,
+                })
+                .map_err(|e| e.to_string())
+            });
+        let written = line.and_then(|l| {
+            let mut f = sink
+                .lock()
+                .map_err(|_| "the runs file's lock".to_string())?;
+            writeln!(f, "{l}").map_err(|e| format!("cannot write {}: {e}", file.display()))
+        });
+        if let (Err(e), Ok(mut v)) = (written, failures.lock()) {
+            v.push(e);
+        }
+        pb.inc(1);
+    });
+    pb.finish_and_clear();
+    let failures = failures
+        .into_inner()
+        .map_err(|_| anyhow::anyhow!("a run panicked"))?;
+    if let Some(first) = failures.first() {
+        anyhow::bail!(
+            "{} of {} runs failed; the first: {first}",
+            failures.len(),
+            jobs.len()
+        );
+    }
+    Ok((jobs.len(), t0.elapsed().as_secs_f64()))
+}
+
+/// The runs recorded in `files` (missing files hold none).
+fn read_runs(files: &[PathBuf]) -> Result<BTreeMap<(usize, usize, u64), Metrics>> {
+    let mut runs = BTreeMap::new();
+    for file in files {
+        let text = match std::fs::read_to_string(file) {
+            Ok(t) => t,
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => continue,
+            Err(e) => return Err(anyhow::anyhow!("cannot read {}: {e}", file.display())),
+        };
+        for (i, line) in text.lines().enumerate() {
+            let r: RunRow = serde_json::from_str(line)
+                .map_err(|e| user(format!("{}:{}: {e}", file.display(), i + 1)))?;
+            runs.insert((r.point, r.experiment, r.seed), r.metrics);
+        }
+    }
+    Ok(runs)
 }
 
 /// The parameter sets of a sets file.
@@ -308,7 +372,6 @@ fn read_sets(file: &Path) -> Result<Vec<Point>> {
 
 /// Reads every runs file in `out` and writes the tables and plots.
 fn aggregate(h: &Header, out: &Path) -> Result<()> {
-    let mut runs: BTreeMap<(usize, usize, u64), Metrics> = BTreeMap::new();
     let mut entries: Vec<PathBuf> = std::fs::read_dir(out)
         .with_context(|| format!("cannot read {}", out.display()))?
         .filter_map(|e| e.ok().map(|e| e.path()))
@@ -319,21 +382,15 @@ fn aggregate(h: &Header, out: &Path) -> Result<()> {
         })
         .collect();
     entries.sort();
-    for file in &entries {
-        let text = std::fs::read_to_string(file)
-            .with_context(|| format!("cannot read {}", file.display()))?;
-        for (i, line) in text.lines().enumerate() {
-            let r: RunRow = serde_json::from_str(line)
-                .map_err(|e| user(format!("{}:{}: {e}", file.display(), i + 1)))?;
-            if r.point >= h.points.len() || r.experiment >= h.experiments.len() {
-                return Err(user(format!(
-                    "{}:{}: a run of another sweep",
-                    file.display(),
-                    i + 1
-                )));
-            }
-            runs.insert((r.point, r.experiment, r.seed), r.metrics);
-        }
+    let runs = read_runs(&entries)?;
+    if let Some((pi, ei, _)) = runs
+        .keys()
+        .find(|(pi, ei, _)| *pi >= h.points.len() || *ei >= h.experiments.len())
+    {
+        return Err(user(format!(
+            "{}: a run (set {pi}, experiment {ei}) of another sweep",
+            out.display()
+        )));
     }
     let expected = h.points.len() * h.experiments.len() * h.seeds.len();
     if runs.len() < expected {
@@ -531,7 +588,7 @@ fn region(
     report: &mut String,
 ) -> Result<()> {
     let roles: Vec<Option<Role>> = h.experiments.iter().map(|e| Role::of(e)).collect();
-    if Role::ALL.iter().any(|r| !roles.contains(&Some(*r))) {
+    if Role::ALL[..4].iter().any(|r| !roles.contains(&Some(*r))) {
         return Ok(());
     }
     let mut csv = String::new();

@@ -73,7 +73,7 @@ fn one_at_a_time_sweep_writes_its_table_and_plots() {
     ] {
         assert!(d.join(f).is_file(), "{f} missing");
     }
-    // Without the five paper experiments there is no region table.
+    // Without the paper's four hold experiments there is no region table.
     assert!(!d.join("region.csv").exists());
 }
 

@@ -181,19 +181,37 @@ fn overlay(base: &mut toml::Table, over: toml::Table) {
     }
 }
 
-/// The document with its `extends` chain resolved: each named preset
-/// under the keys of the document that extends it.
-fn resolve_extends(mut table: toml::Table) -> Result<toml::Table, ExperimentError> {
-    let mut chain: Vec<String> = Vec::new();
-    while let Some(base) = table.remove("extends") {
-        let name = match base {
-            toml::Value::String(s) => s,
-            other => {
-                return Err(err(format!(
-                    "extends must be a preset name (a string), got {other}"
-                )))
-            }
-        };
+/// The document with its `extends` resolved: the named presets (or twin
+/// profiles) laid over each other in order, then the document's own keys.
+fn resolve_extends(table: toml::Table) -> Result<toml::Table, ExperimentError> {
+    resolve_with(table, &mut Vec::new())
+}
+
+fn resolve_with(
+    mut table: toml::Table,
+    chain: &mut Vec<String>,
+) -> Result<toml::Table, ExperimentError> {
+    let Some(ext) = table.remove("extends") else {
+        return Ok(table);
+    };
+    let expected = |other: &dyn std::fmt::Display| {
+        err(format!(
+            "extends must be a preset name or a list of them (strings), got {other}"
+        ))
+    };
+    let names: Vec<String> = match ext {
+        toml::Value::String(s) => vec![s],
+        toml::Value::Array(a) if !a.is_empty() => a
+            .into_iter()
+            .map(|v| match v {
+                toml::Value::String(s) => Ok(s),
+                other => Err(expected(&other)),
+            })
+            .collect::<Result<_, _>>()?,
+        other => return Err(expected(&other)),
+    };
+    let mut merged = toml::Table::new();
+    for name in names {
         if chain.contains(&name) || chain.len() >= EXTENDS_MAX {
             chain.push(name);
             return Err(err(format!(
@@ -201,14 +219,16 @@ fn resolve_extends(mut table: toml::Table) -> Result<toml::Table, ExperimentErro
                 chain.join(" -> ")
             )));
         }
-        let mut merged: toml::Table = crate::presets::preset_text(&name)?
+        let base: toml::Table = crate::presets::preset_text(&name)?
             .parse()
             .map_err(|e| err(format!("preset {name}: {e}")))?;
-        overlay(&mut merged, table);
         chain.push(name);
-        table = merged;
+        let base = resolve_with(base, chain)?;
+        chain.pop();
+        overlay(&mut merged, base);
     }
-    Ok(table)
+    overlay(&mut merged, table);
+    Ok(merged)
 }
 
 impl ExperimentConfig {

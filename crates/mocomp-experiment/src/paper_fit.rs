@@ -174,8 +174,9 @@ const SUCCESS_BAND: [f64; 2] = [2.5, 5.5];
 /// success criterion may not be able to meet: the paper judged blebs).
 pub const INJECTION_CHECK: &str = "injection_successes";
 
-/// The criterion's checks for summaries of the five paper experiments, in
-/// a fixed order (`None` unless all five are present).
+/// The criterion's checks for summaries of the paper experiments, in a
+/// fixed order (`None` unless the four hold runs are present; the
+/// injections' check only when the injections are).
 pub fn checks(by_role: &[(Role, Summary)]) -> Option<Vec<Check>> {
     let get = |r: Role| by_role.iter().find(|(k, _)| *k == r).map(|(_, s)| s);
     let (a, b, c, d, inj) = (
@@ -183,7 +184,7 @@ pub fn checks(by_role: &[(Role, Summary)]) -> Option<Vec<Check>> {
         get(Role::Fig4b)?,
         get(Role::Fig4c)?,
         get(Role::Fig4d)?,
-        get(Role::Injection)?,
+        get(Role::Injection),
     );
     let mut out = Vec::new();
     let mut push = |name: String, paper: String, twin: f64, pass: bool| {
@@ -257,6 +258,9 @@ pub fn checks(by_role: &[(Role, Summary)]) -> Option<Vec<Check>> {
         d.gain_median - c.gain_median,
         d.gain_median > c.gain_median,
     );
+    let Some(inj) = inj else {
+        return Some(out);
+    };
     let succ = inj.successes_mean.unwrap_or(f64::NAN);
     push(
         INJECTION_CHECK.into(),
@@ -367,6 +371,9 @@ mod tests {
             failed,
             ["fig4a_max", "fig4c_max", "fig4d_max", "injection_successes"]
         );
-        assert!(checks(&defaults[..4]).is_none());
+        // Without the injections, the hold-run checks alone.
+        let hold = checks(&defaults[..4]).unwrap();
+        assert_eq!(hold.len(), c.len() - 1);
+        assert!(checks(&defaults[..3]).is_none());
     }
 }

@@ -34,10 +34,18 @@ pub const PRESETS: &[(&str, &str)] = &[
     ),
 ];
 
-/// The TOML text of preset `name`.
+/// (name, TOML text) of every twin profile: twin and fault settings
+/// without an experiment, for `extends = ["<preset>", "<profile>"]`.
+pub const PROFILES: &[(&str, &str)] = &[(
+    "paper-calibrated",
+    include_str!("../presets/profiles/paper-calibrated.toml"),
+)];
+
+/// The TOML text of preset or profile `name`.
 pub fn preset_text(name: &str) -> Result<&'static str, ExperimentError> {
     PRESETS
         .iter()
+        .chain(PROFILES)
         .find(|(n, _)| *n == name)
         .map(|(_, t)| *t)
         .ok_or_else(|| ExperimentError::UnknownPreset(name.to_string()))
@@ -45,6 +53,12 @@ pub fn preset_text(name: &str) -> Result<&'static str, ExperimentError> {
 
 /// The parsed preset `name`.
 pub fn preset(name: &str) -> Result<ExperimentConfig, ExperimentError> {
+    if PROFILES.iter().any(|(n, _)| *n == name) {
+        return Err(ExperimentError::Config(format!(
+            "`{name}` is a twin profile, not an experiment: extend a preset with it, \
+             extends = [\"paper-fig4a\", \"{name}\"]"
+        )));
+    }
     ExperimentConfig::from_toml(preset_text(name)?)
 }
 

@@ -26,6 +26,11 @@ pub struct RobotSpec {
     pub accel_max_mm_per_s2: f64,
     /// Steady-state speed deficit from friction at low speed.
     pub low_speed_deficit_um_per_s: f64,
+    /// How much larger the deficit is moving up (-z) than down (+z): a
+    /// load such as gravity under a proportional velocity loop helps one
+    /// direction and hinders the other (the deficit is `d - a/2` down and
+    /// `d + a/2` up, at least 0). 0: symmetric.
+    pub deficit_asymmetry_um_per_s: f64,
     /// Encoder noise (SD).
     pub meas_noise_um: f64,
     /// Encoder quantisation step.
@@ -41,6 +46,7 @@ impl Default for RobotSpec {
             tau_s: 0.03,
             accel_max_mm_per_s2: 5.0,
             low_speed_deficit_um_per_s: 3.0,
+            deficit_asymmetry_um_per_s: 0.0,
             meas_noise_um: 0.3,
             meas_resolution_um: 0.1,
             speed_max_mm_per_s: 2.0,
@@ -58,6 +64,11 @@ impl RobotSpec {
             (
                 "low_speed_deficit_um_per_s",
                 self.low_speed_deficit_um_per_s,
+                false,
+            ),
+            (
+                "deficit_asymmetry_um_per_s",
+                self.deficit_asymmetry_um_per_s.abs(),
                 false,
             ),
             ("meas_noise_um", self.meas_noise_um, false),
@@ -117,7 +128,12 @@ impl Axis {
             self.target_um_per_s = v;
             self.pending.pop_front();
         }
-        let d = self.spec.low_speed_deficit_um_per_s;
+        let half = 0.5 * self.spec.deficit_asymmetry_um_per_s;
+        let d = if self.target_um_per_s > 0.0 {
+            (self.spec.low_speed_deficit_um_per_s - half).max(0.0)
+        } else {
+            (self.spec.low_speed_deficit_um_per_s + half).max(0.0)
+        };
         let tgt = self.target_um_per_s.signum() * (self.target_um_per_s.abs() - d).max(0.0);
         let amax = self.spec.accel_max_mm_per_s2 * 1000.0 * dt_s;
         let dv = ((tgt - self.v_um_per_s) * (dt_s / self.spec.tau_s).min(1.0)).clamp(-amax, amax);
