@@ -29,11 +29,21 @@ fn range(v: &[f64], digits: usize) -> String {
     format!("{lo:.digits$} … {hi:.digits$}")
 }
 
+/// The preset of experiment `name` (`paper-fig4a`, ...) on the sourced
+/// twin, or on the calibrated one (`paper-calibrated-fig4a`, ...).
+fn preset_name(name: &str, calibrated: bool) -> String {
+    if calibrated {
+        name.replacen("paper-", "paper-calibrated-", 1)
+    } else {
+        name.to_string()
+    }
+}
+
 /// The configs to run: every experiment with seeds 1..=n, paper controller.
-fn configs(seeds: u64, seg: &SegmenterConfig) -> Result<Vec<ExperimentConfig>> {
+fn configs(seeds: u64, seg: &SegmenterConfig, calibrated: bool) -> Result<Vec<ExperimentConfig>> {
     let mut v = Vec::new();
     for name in EXPERIMENTS {
-        let base = presets::preset(name)?;
+        let base = presets::preset(&preset_name(name, calibrated))?;
         if !matches!(base.controller, ControllerConfig::Paper { .. }) {
             anyhow::bail!("preset {name} does not use the paper's controller");
         }
@@ -48,16 +58,19 @@ fn configs(seeds: u64, seg: &SegmenterConfig) -> Result<Vec<ExperimentConfig>> {
 }
 
 /// Runs the command.
-pub fn run(seeds: u64, seg: SegmenterConfig, out: &Path) -> Result<()> {
-    let cfgs = configs(seeds, &seg)?;
+pub fn run(seeds: u64, seg: SegmenterConfig, calibrated: bool, out: &Path) -> Result<()> {
+    let cfgs = configs(seeds, &seg, calibrated)?;
     let n = cfgs.len();
     let (metrics, _, wall) = crate::batch::run_all(&cfgs, |_| false, false)?;
     let mut by_exp: Vec<Vec<Metrics>> = vec![Vec::new(); EXPERIMENTS.len()];
     for (c, m) in cfgs.iter().zip(metrics) {
-        let k = EXPERIMENTS.iter().position(|e| *e == c.name).unwrap_or(0);
+        let k = EXPERIMENTS
+            .iter()
+            .position(|e| preset_name(e, calibrated) == c.name)
+            .unwrap_or(0);
         by_exp[k].push(m);
     }
-    let md = table(seeds, &seg, &by_exp);
+    let md = table(seeds, &seg, calibrated, &by_exp);
     if let Some(dir) = out.parent().filter(|d| !d.as_os_str().is_empty()) {
         std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
     }
@@ -72,7 +85,7 @@ fn col(ms: &[Metrics], f: impl Fn(&Metrics) -> f64) -> Vec<f64> {
 }
 
 /// The markdown table (deterministic for given results).
-fn table(seeds: u64, seg: &SegmenterConfig, by_exp: &[Vec<Metrics>]) -> String {
+fn table(seeds: u64, seg: &SegmenterConfig, calibrated: bool, by_exp: &[Vec<Metrics>]) -> String {
     let seg_name = match seg {
         SegmenterConfig::Classical => "classical".to_string(),
         SegmenterConfig::Oracle { error_rate } => format!("oracle (error rate {error_rate})"),
@@ -82,10 +95,18 @@ fn table(seeds: u64, seg: &SegmenterConfig, by_exp: &[Vec<Metrics>]) -> String {
         ),
     };
     let mut s = String::new();
-    let _ = writeln!(s, "# Credibility: the paper's outcomes vs the twin's\n");
+    let (title, flag) = if calibrated {
+        (
+            "the twin calibrated against the paper (profile `paper-calibrated`, docs/calibration.md)",
+            " --calibrated",
+        )
+    } else {
+        ("the twin's", "")
+    };
+    let _ = writeln!(s, "# Credibility: the paper's outcomes vs {title}\n");
     let _ = writeln!(
         s,
-        "Produced by `mocomp credibility --seeds {seeds}` (paper controller, {seg_name} segmenter, seeds 1..={seeds}; \
+        "Produced by `mocomp credibility --seeds {seeds}{flag}` (paper controller, {seg_name} segmenter, seeds 1..={seeds}; \
          mean ± sample sd over seeds, range in brackets). Errors are tip-to-ILM distance minus its start value; \
          |drift| is the magnitude of the mean error over the last 10 s; lag and gain from the cross-correlation of \
          needle and retina motion. Paper figures: `../shared/paper/` (abstract, Results, Discussion).\n"
@@ -114,7 +135,8 @@ fn table(seeds: u64, seg: &SegmenterConfig, by_exp: &[Vec<Metrics>]) -> String {
         let per = col(m, |x| x.scan_period_mean_s);
         let _ = writeln!(
             s,
-            "| {name} | max \\|error\\| (um) | {} | {} [{}] |",
+            "| {} | max \\|error\\| (um) | {} | {} [{}] |",
+            preset_name(name, calibrated),
             paper_max[k],
             ms(&maxe, 1),
             range(&maxe, 0)
@@ -148,7 +170,8 @@ fn table(seeds: u64, seg: &SegmenterConfig, by_exp: &[Vec<Metrics>]) -> String {
     let maxe = col(m, |x| x.max_abs_error_um);
     let _ = writeln!(
         s,
-        "| paper-injection | successes of {n_inj} | 4 of 7 | {} [{}] |",
+        "| {} | successes of {n_inj} | 4 of 7 | {} [{}] |",
+        preset_name("paper-injection", calibrated),
         ms(&succ, 2),
         range(&succ, 0)
     );

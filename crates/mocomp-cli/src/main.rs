@@ -283,9 +283,14 @@ enum Cmd {
         seeds: u64,
         #[command(flatten)]
         seg: SegOpts,
-        /// Markdown file to write.
-        #[arg(long, default_value = "docs/credibility.md")]
-        out: PathBuf,
+        /// The paper-calibrated-* presets (the twin calibrated against the
+        /// paper, docs/calibration.md) instead of the sourced twin.
+        #[arg(long)]
+        calibrated: bool,
+        /// Markdown file to write (default: docs/credibility.md, or
+        /// docs/credibility-calibrated.md with --calibrated).
+        #[arg(long)]
+        out: Option<PathBuf>,
     },
     /// Re-run experiments over parameter sets (a grid, one axis at a time,
     /// a Latin hypercube, or sets from a file) and tabulate and plot their
@@ -359,6 +364,11 @@ fn dispatch(cli: Cli) -> Result<()> {
             for (name, _) in presets::PRESETS {
                 let c = presets::preset(name).map_err(user)?;
                 println!("{name:<17} {}", c.description);
+            }
+            for (name, _) in presets::PROFILES {
+                println!(
+                    "{name:<17} a twin profile: extends = [\"<preset>\", \"{name}\"] (docs/calibration.md)"
+                );
             }
             Ok(())
         }
@@ -443,12 +453,24 @@ fn dispatch(cli: Cli) -> Result<()> {
             out,
             quiet,
         } => report(seeds, seed, presets, trials, &out, quiet),
-        Cmd::Credibility { seeds, seg, out } => {
+        Cmd::Credibility {
+            seeds,
+            seg,
+            calibrated,
+            out,
+        } => {
             if seeds == 0 {
                 return Err(user("--seeds must be at least 1"));
             }
             let seg = segmenter_config(&seg, SegmenterConfig::Classical)?;
-            credibility::run(seeds, seg, &out)
+            let out = out.unwrap_or_else(|| {
+                PathBuf::from(if calibrated {
+                    "docs/credibility-calibrated.md"
+                } else {
+                    "docs/credibility.md"
+                })
+            });
+            credibility::run(seeds, seg, calibrated, &out)
         }
     }
 }

@@ -72,6 +72,11 @@ pub(crate) struct SweepArgs {
     /// Simulated duration of the hold runs (s).
     #[arg(long)]
     duration: Option<f64>,
+    /// Checks of the paper criterion a set need not pass to be listed in
+    /// consistent-sets.txt (comma-separated names, as in region.csv): for
+    /// observations no set reproduces, said so in the summary.
+    #[arg(long, value_delimiter = ',')]
+    ignore_checks: Vec<String>,
     /// Run only shard K of N (`K/N`, K from 0); merge with --merge.
     #[arg(long)]
     shard: Option<String>,
@@ -272,7 +277,7 @@ pub(crate) fn run(args: &SweepArgs) -> Result<()> {
             return Ok(());
         }
     }
-    aggregate(&header, &args.out)
+    aggregate(&header, &args.ignore_checks, &args.out)
 }
 
 /// Runs `jobs` on the machine's cores, appending each finished run to
@@ -285,6 +290,14 @@ fn run_appending(
 ) -> Result<(usize, f64)> {
     use std::io::Write as _;
     use std::sync::Mutex;
+    // A line cut off by a killed sweep is dropped before appending.
+    if let Ok(text) = std::fs::read_to_string(file) {
+        if !text.is_empty() && !text.ends_with('\n') {
+            let keep = text.rfind('\n').map_or(0, |i| i + 1);
+            std::fs::write(file, &text[..keep])
+                .with_context(|| format!("cannot repair {}", file.display()))?;
+        }
+    }
     let sink = std::fs::OpenOptions::new()
         .create(true)
         .append(true)
@@ -341,10 +354,22 @@ fn read_runs(files: &[PathBuf]) -> Result<BTreeMap<(usize, usize, u64), Metrics>
             Err(e) if e.kind() == std::io::ErrorKind::NotFound => continue,
             Err(e) => return Err(anyhow::anyhow!("cannot read {}: {e}", file.display())),
         };
-        for (i, line) in text.lines().enumerate() {
-            let r: RunRow = serde_json::from_str(line)
-                .map_err(|e| user(format!("{}:{}: {e}", file.display(), i + 1)))?;
-            runs.insert((r.point, r.experiment, r.seed), r.metrics);
+        let lines: Vec<&str> = text.lines().collect();
+        for (i, line) in lines.iter().enumerate() {
+            match serde_json::from_str::<RunRow>(line) {
+                Ok(r) => {
+                    runs.insert((r.point, r.experiment, r.seed), r.metrics);
+                }
+                // A run cut off mid-line by a killed sweep: it is run again.
+                Err(_) if i + 1 == lines.len() && !text.ends_with('\n') => {
+                    eprintln!(
+                        "{}:{}: an unfinished last line (an interrupted sweep); that run is not counted",
+                        file.display(),
+                        i + 1
+                    );
+                }
+                Err(e) => return Err(user(format!("{}:{}: {e}", file.display(), i + 1))),
+            }
         }
     }
     Ok(runs)
@@ -371,7 +396,7 @@ fn read_sets(file: &Path) -> Result<Vec<Point>> {
 }
 
 /// Reads every runs file in `out` and writes the tables and plots.
-fn aggregate(h: &Header, out: &Path) -> Result<()> {
+fn aggregate(h: &Header, ignore: &[String], out: &Path) -> Result<()> {
     let mut entries: Vec<PathBuf> = std::fs::read_dir(out)
         .with_context(|| format!("cannot read {}", out.display()))?
         .filter_map(|e| e.ok().map(|e| e.path()))
@@ -431,6 +456,9 @@ fn aggregate(h: &Header, out: &Path) -> Result<()> {
     );
     let _ = writeln!(report, "median over seeds: max |e| / RMS (um)");
     for (pi, p) in h.points.iter().enumerate() {
+        if cells[pi].iter().all(Option::is_none) {
+            continue;
+        }
         let _ = write!(report, "{:>3} {:<60}", pi, truncate(&p.label(), 60));
         for (ei, e) in h.experiments.iter().enumerate() {
             match &cells[pi][ei] {
@@ -451,7 +479,7 @@ fn aggregate(h: &Header, out: &Path) -> Result<()> {
         report.push('\n');
     }
     across_sets(h, &cells, &mut report);
-    region(h, &cells, out, &mut report)?;
+    region(h, &cells, ignore, out, &mut report)?;
     for (ai, a) in h.axes.iter().enumerate() {
         let png = axis_plot(h, ai, &cells)?;
         let name = format!("sweep-{}.png", file_safe(&a.path));
@@ -584,6 +612,7 @@ fn across_sets(h: &Header, cells: &[Vec<Option<Summary>>], report: &mut String) 
 fn region(
     h: &Header,
     cells: &[Vec<Option<Summary>>],
+    ignore: &[String],
     out: &Path,
     report: &mut String,
 ) -> Result<()> {
@@ -612,6 +641,19 @@ fn region(
             }
             csv.push_str(",passed,hold_consistent,consistent\n");
         }
+        if let Some(bad) = ignore
+            .iter()
+            .find(|n| !checks.iter().any(|c| &c.name == *n))
+        {
+            return Err(user(format!(
+                "--ignore-checks: no check `{bad}` (the checks: {})",
+                checks
+                    .iter()
+                    .map(|c| c.name.as_str())
+                    .collect::<Vec<_>>()
+                    .join(", ")
+            )));
+        }
         let passed = checks.iter().filter(|c| c.pass).count();
         let _ = write!(csv, "{pi},\"{}\"", p.label());
         for c in &checks {
@@ -620,10 +662,10 @@ fn region(
                 *fails.entry(c.name.clone()).or_default() += 1;
             }
         }
-        let all = passed == checks.len();
+        let all = checks.iter().all(|c| c.pass || ignore.contains(&c.name));
         let hold = checks
             .iter()
-            .all(|c| c.pass || c.name == paper_fit::INJECTION_CHECK);
+            .all(|c| c.pass || c.name == paper_fit::INJECTION_CHECK || ignore.contains(&c.name));
         let _ = writeln!(csv, ",{passed},{hold},{all}");
         if all {
             consistent.push(pi);
@@ -653,9 +695,14 @@ fn region(
         .context("cannot write hold-consistent-sets.txt")?;
     let _ = writeln!(
         report,
-        "\npaper criterion: {} of {} sets reproduce every observation (consistent-sets.txt); {} every hold-run one (hold-consistent-sets.txt); per check: region.csv",
+        "\npaper criterion: {} of {} sets reproduce every observation{} (consistent-sets.txt); {} every hold-run one (hold-consistent-sets.txt); per check: region.csv",
         consistent.len(),
         closest.len(),
+        if ignore.is_empty() {
+            String::new()
+        } else {
+            format!(" but {}", ignore.join(", "))
+        },
         hold_consistent.len()
     );
     let _ = writeln!(report, "checks failed, by how many sets:");
@@ -724,7 +771,9 @@ fn axis_plot(h: &Header, ai: usize, cells: &[Vec<Option<Summary>>]) -> Result<Ve
                 format!(
                     "{} - {} - {} seeds per set{}",
                     a.path,
-                    h.controller.as_deref().unwrap_or("configured controller"),
+                    h.controller
+                        .as_deref()
+                        .unwrap_or("each experiment's controller"),
                     h.seeds.len(),
                     if oat { "" } else { " (binned)" }
                 )

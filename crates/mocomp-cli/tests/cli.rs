@@ -41,6 +41,8 @@ fn presets_lists_the_paper_experiments() {
         "paper-fig4c",
         "paper-fig4d",
         "paper-injection",
+        "paper-calibrated-fig4a",
+        "paper-calibrated-injection",
         "physio-supine",
         "physio-seated",
         "physio-supine-windkessel",

@@ -73,7 +73,13 @@ fn main() {
     let mut a = std::env::args().skip(1);
     let name = a.next().unwrap_or_else(|| "physio-supine".into());
     let seed: u64 = a.next().and_then(|s| s.parse().ok()).unwrap_or(1);
-    let mut cfg = presets::preset(&name).expect("preset");
+    // A preset, or a TOML config (its controller is replaced below).
+    let mut cfg = if name.ends_with(".toml") {
+        let text = std::fs::read_to_string(&name).expect("config file");
+        mocomp_experiment::ExperimentConfig::from_toml(&text).expect("config")
+    } else {
+        presets::preset(&name).expect("preset")
+    };
     cfg.seed = seed;
     let mut p = mocomp_control::PredictiveParams::default();
     if let Some(v) = std::env::var("QUIET").ok().and_then(|s| s.parse().ok()) {

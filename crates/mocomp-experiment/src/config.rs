@@ -368,6 +368,38 @@ start_height_um = [100.0, 300.0]
         }
     }
 
+    /// A list of bases is laid over in order: a twin profile after the
+    /// experiment it calibrates, the document's own keys last.
+    #[test]
+    fn a_config_extends_a_preset_and_a_profile() {
+        let c = ExperimentConfig::from_toml(
+            "name = \"v\"\nextends = [\"paper-fig4c\", \"paper-calibrated\"]\n\
+             [twin.robot]\ntau_s = 0.2\n",
+        )
+        .unwrap();
+        let base = crate::presets::preset("paper-fig4c").unwrap();
+        let cal = crate::presets::preset("paper-calibrated-fig4c").unwrap();
+        assert_eq!((&c.motion, &c.controller), (&base.motion, &base.controller));
+        assert_eq!(c.twin.robot.tau_s, 0.2);
+        assert_eq!(c.twin.timing, cal.twin.timing);
+        assert_eq!(c.faults, cal.faults);
+        assert_eq!(
+            c.twin.robot.deficit_asymmetry_um_per_s,
+            cal.twin.robot.deficit_asymmetry_um_per_s
+        );
+        for (bad, names) in [
+            ("extends = []\n", "extends"),
+            ("extends = [\"paper-fig4a\", 3]\n", "extends"),
+            ("extends = [\"paper-fig4a\", \"nope\"]\n", "nope"),
+        ] {
+            let e = ExperimentConfig::from_toml(bad).unwrap_err().to_string();
+            assert!(e.contains(names), "{bad}: {e}");
+        }
+        // A profile alone is not an experiment.
+        let e = crate::presets::preset("paper-calibrated").unwrap_err();
+        assert!(e.to_string().contains("twin profile"), "{e}");
+    }
+
     #[test]
     fn unknown_keys_are_rejected_everywhere() {
         for bad in [

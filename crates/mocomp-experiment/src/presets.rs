@@ -17,6 +17,26 @@ pub const PRESETS: &[(&str, &str)] = &[
         include_str!("../presets/paper-injection.toml"),
     ),
     (
+        "paper-calibrated-fig4a",
+        include_str!("../presets/paper-calibrated-fig4a.toml"),
+    ),
+    (
+        "paper-calibrated-fig4b",
+        include_str!("../presets/paper-calibrated-fig4b.toml"),
+    ),
+    (
+        "paper-calibrated-fig4c",
+        include_str!("../presets/paper-calibrated-fig4c.toml"),
+    ),
+    (
+        "paper-calibrated-fig4d",
+        include_str!("../presets/paper-calibrated-fig4d.toml"),
+    ),
+    (
+        "paper-calibrated-injection",
+        include_str!("../presets/paper-calibrated-injection.toml"),
+    ),
+    (
         "physio-supine",
         include_str!("../presets/physio-supine.toml"),
     ),

@@ -121,7 +121,7 @@ impl Point {
         }
         self.settings
             .iter()
-            .map(|s| format!("{}={}", s.path, s.value))
+            .map(|s| format!("{}={}", s.path, significant(s.value)))
             .collect::<Vec<_>>()
             .join(",")
     }
@@ -162,6 +162,18 @@ impl Point {
         }
         Ok(Point { settings })
     }
+}
+
+/// `v` to 4 significant digits, as the shortest decimal that reads back
+/// to that (labels and sets files stay readable; a Latin hypercube's
+/// draws have 16).
+pub fn significant(v: f64) -> f64 {
+    if v == 0.0 || !v.is_finite() {
+        return v;
+    }
+    let digits = 3 - v.abs().log10().floor() as i32;
+    let scale = 10f64.powi(digits);
+    (v * scale).round() / scale
 }
 
 /// The parameter sets of a design, in a fixed order.
@@ -344,6 +356,9 @@ mod tests {
         let g = points(&axes, Design::Grid).unwrap();
         assert_eq!(g.len(), 6);
         assert_eq!(g[1].label(), "a=1,b=20");
+        assert_eq!(significant(0.083289153), 0.08329);
+        assert_eq!(significant(5.897815972), 5.898);
+        assert_eq!(significant(-120.0), -120.0);
         let o = points(&axes, Design::OneAtATime).unwrap();
         assert_eq!(o.len(), 6);
         assert_eq!(o[0].label(), "defaults");

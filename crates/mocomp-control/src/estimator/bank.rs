@@ -123,10 +123,10 @@ impl RetinaEstimator {
         let r = self.p.meas_sd_um.powi(2);
         let gate = self.p.gate_sigmas;
         let dt = t - self.t_s;
-        let mut ok = false;
+        let (mut accepting, mut active_models) = (0usize, 0usize);
         // The innovation of the model in use (the best-scored active model:
         // the pulse model may have been dropped since the scan began).
-        let (mut nu_best, mut best_score) = (f64::NAN, f64::INFINITY);
+        let (mut nu_best, mut best_score, mut best_ok) = (f64::NAN, f64::INFINITY, false);
         for (i, kf) in kfs.iter_mut().enumerate() {
             if i == PULSE && !active {
                 continue;
@@ -138,17 +138,20 @@ impl RetinaEstimator {
                 Self::add_beat_variance(&self.p, kf, phi0);
             }
             let nu = z - m.meas(&kf.x, b);
+            let sd = kf.innovation_sd(&m.h(&kf.x, b), r);
+            let expected =
+                nu.is_finite() && (nu.abs() <= gate * sd || nu.abs() <= self.p.gate_floor_um);
+            active_models += 1;
+            accepting += usize::from(expected);
             if self.score[i] < best_score {
                 best_score = self.score[i];
                 nu_best = nu;
-            }
-            let sd = kf.innovation_sd(&m.h(&kf.x, b), r);
-            if nu.is_finite() && (nu.abs() <= gate * sd || nu.abs() <= self.p.gate_floor_um) {
-                ok = true;
+                best_ok = expected;
             }
         }
+        let quorum = self.p.gate_quorum * active_models as f64;
         Gate {
-            plausible: ok,
+            plausible: best_ok || (accepting > 0 && accepting as f64 >= quorum),
             nu_in_use: nu_best,
         }
     }

@@ -60,6 +60,10 @@ pub struct EstimatorParams {
     pub gate_sigmas: f64,
     /// Innovations below this are never gated, um.
     pub gate_floor_um: f64,
+    /// A sample is plausible if the model in use expects it, or at least
+    /// this share of the active models does (0: any one of them, so the
+    /// widest model decides).
+    pub gate_quorum: f64,
     /// Re-initialise after this many fully rejected scans.
     pub reacquire_after: u32,
     /// Scans after a (re-)initialisation before the bank counts as locked
@@ -106,6 +110,7 @@ impl Default for EstimatorParams {
             offset_prior_um: 15.0,
             gate_sigmas: 5.0,
             gate_floor_um: 6.0,
+            gate_quorum: 0.5,
             reacquire_after: 4,
             lock_scans: 25,
             lock_rms_um: 1.0,
@@ -177,6 +182,7 @@ impl EstimatorParams {
         check("estimator.offset_prior_um", self.offset_prior_um, 1e-3, 1e4)?;
         check("estimator.gate_sigmas", self.gate_sigmas, 1.0, 100.0)?;
         check("estimator.gate_floor_um", self.gate_floor_um, 0.0, 1e4)?;
+        check("estimator.gate_quorum", self.gate_quorum, 0.0, 1.0)?;
         check("estimator.lock_scans", self.lock_scans as f64, 0.0, 1e4)?;
         check("estimator.lock_rms_um", self.lock_rms_um, 0.0, 1e4)?;
         check(
