@@ -259,7 +259,7 @@ pub(crate) fn run(args: &SweepArgs) -> Result<()> {
             None => "runs.jsonl".to_string(),
         });
         // Runs already in the file (an interrupted sweep) are not redone.
-        let done = read_runs(&[file.clone()])?;
+        let done = read_runs(std::slice::from_ref(&file))?;
         let mine: Vec<&(usize, usize, ExperimentConfig)> = cfgs
             .iter()
             .enumerate()
@@ -727,7 +727,7 @@ fn axis_plot(h: &Header, ai: usize, cells: &[Vec<Option<Summary>>]) -> Result<Ve
     const COLORS: [[u8; 3]; 6] = [ORANGE, BLUE, GREEN, RED, GREY, [148, 103, 189]];
     let a = &h.axes[ai];
     let oat = h.design == Some(Design::OneAtATime);
-    let metrics: [(&str, fn(&Summary) -> f64); 4] = [
+    let metrics: [(&str, Figure); 4] = [
         ("max |e| (um), median of seeds", |s| s.max_median_um),
         ("|drift| (um)", |s| s.abs_drift_median_um),
         ("phase lag (s)", |s| s.lag_median_s),
@@ -787,6 +787,9 @@ fn axis_plot(h: &Header, ai: usize, cells: &[Vec<Option<Summary>>]) -> Result<Ve
     }
     Ok(render_png(&panels, 1100, 1200)?)
 }
+
+/// Reads one figure of a summary.
+type Figure = fn(&Summary) -> f64;
 
 /// Medians of y per distinct x (at most 12), else per one of 6 equal bins.
 fn binned(mut pts: Vec<(f64, f64)>) -> Vec<(f64, f64)> {
