@@ -110,7 +110,7 @@ impl Default for EstimatorParams {
             offset_prior_um: 15.0,
             gate_sigmas: 5.0,
             gate_floor_um: 6.0,
-            gate_quorum: 0.5,
+            gate_quorum: 0.0,
             reacquire_after: 4,
             lock_scans: 25,
             lock_rms_um: 1.0,
