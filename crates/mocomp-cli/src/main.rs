@@ -13,6 +13,8 @@ mod report;
 mod ros_args;
 mod segment;
 mod sweep;
+mod sweep_header;
+mod sweep_plot;
 #[cfg(feature = "unet")]
 mod train;
 mod unet;

@@ -4,13 +4,13 @@
 //! axis, and, when the five paper experiments are in the sweep, which sets
 //! reproduce the paper (`mocomp_experiment::paper_fit`).
 
+use crate::sweep_header::{short, Header};
 use crate::{set_controller, user, CtrlArg, SegOpts};
 use anyhow::{Context, Result};
 use clap::{Args, ValueEnum};
 use mocomp_experiment::paper_fit::{self, Role, Summary};
 use mocomp_experiment::sweep::{self, Axis, Design, Point};
 use mocomp_experiment::{ExperimentConfig, Metrics};
-use mocomp_plot::{render_png, Panel, Series, BLUE, GREEN, GREY, ORANGE, RED};
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
 use std::fmt::Write as _;
@@ -89,21 +89,6 @@ pub(crate) struct SweepArgs {
     /// Hide the progress bar.
     #[arg(long)]
     quiet: bool,
-}
-
-/// What a sweep is, written to `sweep.json` so shards and merges can
-/// check they belong together.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-struct Header {
-    experiments: Vec<String>,
-    axes: Vec<Axis>,
-    design: Option<Design>,
-    points: Vec<Point>,
-    seeds: Vec<u64>,
-    controller: Option<String>,
-    segmenter: String,
-    /// The experiments' own values of each axis (the defaults' abscissa).
-    base_values: Vec<Option<f64>>,
 }
 
 /// One finished run (a line of a runs file).
@@ -481,7 +466,7 @@ fn aggregate(h: &Header, ignore: &[String], out: &Path) -> Result<()> {
     across_sets(h, &cells, &mut report);
     region(h, &cells, ignore, out, &mut report)?;
     for (ai, a) in h.axes.iter().enumerate() {
-        let png = axis_plot(h, ai, &cells)?;
+        let png = crate::sweep_plot::axis_plot(h, ai, &cells)?;
         let name = format!("sweep-{}.png", file_safe(&a.path));
         std::fs::write(out.join(&name), png).with_context(|| format!("cannot write {name}"))?;
     }
@@ -500,10 +485,6 @@ fn truncate(s: &str, n: usize) -> String {
     } else {
         s.chars().take(n - 1).collect::<String>() + "…"
     }
-}
-
-fn short(name: &str) -> &str {
-    name.strip_prefix("paper-").unwrap_or(name)
 }
 
 fn file_safe(path: &str) -> String {
@@ -717,110 +698,4 @@ fn region(
         let _ = writeln!(report, "  {nf}  {pi:>3}  {}", h.points[*pi].label());
     }
     Ok(())
-}
-
-/// One plot per axis: median over seeds of max |e|, |drift|, lag and gain
-/// against the axis's value, a line per experiment. One-at-a-time sets
-/// give the curve through the experiments' own value; other designs are
-/// binned (medians of the sets in each of up to 6 bins).
-fn axis_plot(h: &Header, ai: usize, cells: &[Vec<Option<Summary>>]) -> Result<Vec<u8>> {
-    const COLORS: [[u8; 3]; 6] = [ORANGE, BLUE, GREEN, RED, GREY, [148, 103, 189]];
-    let a = &h.axes[ai];
-    let oat = h.design == Some(Design::OneAtATime);
-    let metrics: [(&str, Figure); 4] = [
-        ("max |e| (um), median of seeds", |s| s.max_median_um),
-        ("|drift| (um)", |s| s.abs_drift_median_um),
-        ("phase lag (s)", |s| s.lag_median_s),
-        ("tracking gain", |s| s.gain_median),
-    ];
-    let mut panels = Vec::new();
-    for (mi, (mname, f)) in metrics.iter().enumerate() {
-        let mut series = Vec::new();
-        for (ei, e) in h.experiments.iter().enumerate() {
-            let mut pts: Vec<(f64, f64)> = Vec::new();
-            for (pi, p) in h.points.iter().enumerate() {
-                let Some(c) = &cells[pi][ei] else { continue };
-                let x = if oat {
-                    // This axis's sets, and the defaults at the own value.
-                    match (p.settings.len(), p.get(&a.path)) {
-                        (1, Some(v)) => Some(v),
-                        (0, _) => h.base_values[ai],
-                        _ => None,
-                    }
-                } else {
-                    p.get(&a.path).or(h.base_values[ai])
-                };
-                if let Some(x) = x {
-                    pts.push((x, f(c)));
-                }
-            }
-            let pts = binned(pts);
-            if pts.is_empty() {
-                continue;
-            }
-            series.push(Series {
-                label: short(e).to_string(),
-                color: COLORS[ei % COLORS.len()],
-                x: pts.iter().map(|p| p.0).collect(),
-                y: pts.iter().map(|p| p.1).collect(),
-                width: 2,
-            });
-        }
-        panels.push(Panel {
-            title: if mi == 0 {
-                format!(
-                    "{} - {} - {} seeds per set{}",
-                    a.path,
-                    h.controller
-                        .as_deref()
-                        .unwrap_or("each experiment's controller"),
-                    h.seeds.len(),
-                    if oat { "" } else { " (binned)" }
-                )
-            } else {
-                String::new()
-            },
-            x_label: a.path.clone(),
-            y_label: mname.to_string(),
-            series,
-        });
-    }
-    Ok(render_png(&panels, 1100, 1200)?)
-}
-
-/// Reads one figure of a summary.
-type Figure = fn(&Summary) -> f64;
-
-/// Medians of y per distinct x (at most 12), else per one of 6 equal bins.
-fn binned(mut pts: Vec<(f64, f64)>) -> Vec<(f64, f64)> {
-    pts.retain(|p| p.0.is_finite() && p.1.is_finite());
-    pts.sort_by(|a, b| a.0.total_cmp(&b.0));
-    let mut xs: Vec<f64> = pts.iter().map(|p| p.0).collect();
-    xs.dedup();
-    let groups: Vec<(f64, Vec<f64>)> = if xs.len() <= 12 {
-        xs.iter()
-            .map(|&x| (x, pts.iter().filter(|p| p.0 == x).map(|p| p.1).collect()))
-            .collect()
-    } else {
-        let (lo, hi) = (xs[0], xs[xs.len() - 1]);
-        (0..6)
-            .map(|b| {
-                let (l, r) = (
-                    lo + (hi - lo) * b as f64 / 6.0,
-                    lo + (hi - lo) * (b + 1) as f64 / 6.0,
-                );
-                let ys = pts
-                    .iter()
-                    .filter(|p| p.0 >= l && (p.0 < r || (b == 5 && p.0 <= r)))
-                    .map(|p| p.1)
-                    .collect();
-                (0.5 * (l + r), ys)
-            })
-            .collect()
-    };
-    groups
-        .into_iter()
-        .filter(|(_, ys)| !ys.is_empty())
-        .map(|(x, ys)| (x, paper_fit::median(&ys)))
-        .collect()
 }
