@@ -71,19 +71,11 @@ pub struct Summary {
     pub vitreous_mean: Option<f64>,
 }
 
-/// Median (NaN when empty).
+/// Median, NaNs left out (NaN when nothing is left).
 pub fn median(v: &[f64]) -> f64 {
     let mut s: Vec<f64> = v.iter().copied().filter(|x| !x.is_nan()).collect();
-    if s.is_empty() {
-        return f64::NAN;
-    }
     s.sort_by(f64::total_cmp);
-    let n = s.len();
-    if n % 2 == 1 {
-        s[n / 2]
-    } else {
-        0.5 * (s[n / 2 - 1] + s[n / 2])
-    }
+    mocomp_core::percentile_sorted(&s, 50.0).unwrap_or(f64::NAN)
 }
 
 fn mean(v: &[f64]) -> f64 {
