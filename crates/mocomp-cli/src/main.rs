@@ -8,6 +8,7 @@ mod credibility;
 mod dataset;
 mod eval;
 mod figures;
+mod floor_cmd;
 mod replay;
 mod report;
 mod ros_args;
@@ -83,7 +84,7 @@ pub(crate) enum CtrlArg {
 
 /// The experiment and the settings `run` and `compare` may override.
 #[derive(Args)]
-struct Overrides {
+pub(crate) struct Overrides {
     /// A preset name (see `mocomp presets`) or a TOML config file.
     experiment: String,
     /// Master seed, or first seed of a comparison (overrides the config).
@@ -98,7 +99,7 @@ struct Overrides {
 
 impl Overrides {
     /// Loads the experiment and applies the overrides (not yet validated).
-    fn load(&self) -> Result<ExperimentConfig> {
+    pub(crate) fn load(&self) -> Result<ExperimentConfig> {
         let mut cfg = load_experiment(&self.experiment)?;
         if let Some(s) = self.seed {
             cfg.seed = s;
@@ -299,6 +300,11 @@ enum Cmd {
     /// figures; with the paper's experiments, which sets reproduce the
     /// paper.
     Sweep(Box<sweep::SweepArgs>),
+    /// The physical floor of an experiment's motion: the least max error
+    /// any controller could reach with perfect foresight under the robot's
+    /// speed and acceleration limits, beside the achieved error, over a
+    /// sweep of the acceleration limit.
+    Floor(floor_cmd::FloorArgs),
     /// Train a MONAI UNet (on twin scenes by default, or on labelled scans
     /// in the authors' layout) and write safetensors + a model card.
     Train(TrainArgs),
@@ -423,6 +429,7 @@ fn dispatch(cli: Cli) -> Result<()> {
             segment::run(&inputs, s.as_mut(), any_size, &out)
         }
         Cmd::Sweep(args) => sweep::run(&args),
+        Cmd::Floor(args) => floor_cmd::run(&args),
         Cmd::Train(args) => {
             #[cfg(feature = "unet")]
             {

@@ -6,6 +6,7 @@
 
 pub mod config;
 pub mod faults;
+pub mod floor;
 pub mod metrics;
 pub mod output;
 pub mod paper_fit;
