@@ -27,8 +27,9 @@
 // Matrix code reads best with explicit indices.
 #![allow(clippy::needless_range_loop)]
 
-/// Steps of the plan (command periods).
-pub const PLAN_STEPS: usize = 32;
+/// Most steps of a plan (command periods); `PlannerModel::steps` says how
+/// many a planner uses.
+pub const PLAN_STEPS: usize = 64;
 const N: usize = PLAN_STEPS;
 /// Coordinate-descent sweeps per plan.
 const SWEEPS: usize = 24;
@@ -52,12 +53,16 @@ pub struct PlannerModel {
     pub trust_s: f64,
     /// Cost of using the full acceleration for one step, um^2.
     pub accel_cost_um2: f64,
+    /// Steps of the plan (1..=`PLAN_STEPS`; clamped).
+    pub steps: usize,
 }
 
 /// The planner (see the module docs).
 #[derive(Debug, Clone)]
 pub struct Planner {
     m: PlannerModel,
+    /// Steps in use (`m.steps` clamped).
+    n: usize,
     alpha: f64,
     delay: usize,
     w: [f64; N],
@@ -73,8 +78,9 @@ impl Planner {
     /// A planner for `m` (validated by the caller: positive, finite).
     pub fn new(m: PlannerModel) -> Self {
         let dt = m.dt_s;
+        let n = m.steps.clamp(1, N);
         let alpha = 1.0 - (-dt / m.tau_s).exp();
-        let delay = ((m.latency_s / dt).round() as usize).min(N - 1);
+        let delay = ((m.latency_s / dt).round() as usize).min(n - 1);
         // Response of z_{k+1} to a unit command step acting from step 0 on.
         let mut step = [0.0; N];
         let (mut z, mut v) = (0.0, 0.0);
@@ -87,8 +93,8 @@ impl Planner {
         // a_i raises every command from plan step i on by dt; plan step i
         // acts from model step delay + i on.
         let mut b = [[0.0; N]; N];
-        for k in 0..N {
-            for i in 0..N {
+        for k in 0..n {
+            for i in 0..n {
                 let start = i + delay;
                 if k >= start {
                     b[k][i] = dt * step[k - start];
@@ -98,14 +104,15 @@ impl Planner {
         let w: [f64; N] = std::array::from_fn(|k| (-((k + 1) as f64) * dt / m.trust_s).exp());
         let lambda = m.accel_cost_um2 / (m.accel_max_um_per_s2 * m.accel_max_um_per_s2);
         let mut h = [[0.0; N]; N];
-        for i in 0..N {
-            for j in 0..N {
-                h[i][j] = (0..N).map(|k| w[k] * b[k][i] * b[k][j]).sum();
+        for i in 0..n {
+            for j in 0..n {
+                h[i][j] = (0..n).map(|k| w[k] * b[k][i] * b[k][j]).sum();
             }
             h[i][i] += lambda.max(1e-12);
         }
         Self {
             m,
+            n,
             alpha,
             delay,
             w,
@@ -118,6 +125,22 @@ impl Planner {
     /// Steps before a command sent now takes effect.
     pub fn delay_steps(&self) -> usize {
         self.delay
+    }
+
+    /// A planner for `m` that keeps this one's last plans as its warm start
+    /// (a new robot model mid-run should not restart the plan from rest).
+    pub fn remodelled(&self, m: PlannerModel) -> Self {
+        let mut p = Self::new(m);
+        for (new, old) in p.a.iter_mut().zip(&self.a) {
+            let n = p.n.min(self.n);
+            new[..n].copy_from_slice(&old[..n]);
+        }
+        p
+    }
+
+    /// Steps of the plan.
+    pub fn steps(&self) -> usize {
+        self.n
     }
 
     /// Forgets the warm start.
@@ -165,12 +188,13 @@ impl Planner {
         u_prev: f64,
         sc: &Scenarios,
     ) -> f64 {
+        let n = self.n;
         let ns = sc.n.clamp(1, MAX_SCENARIOS);
-        let shared = sc.shared.clamp(1, N);
+        let shared = sc.shared.clamp(1, n);
         // Free response: the pending commands, then `u_prev` held.
         let (mut z, mut v) = (z0_um, v0_um_per_s);
         let mut zf = [0.0; N];
-        for k in 0..N {
+        for k in 0..n {
             let c = match pending.get(k) {
                 Some(&c) if k < self.delay => c,
                 _ => u_prev,
@@ -187,15 +211,15 @@ impl Planner {
         for s in 0..ns {
             // Linear term f = B^T W r, r the goal minus the free response.
             let mut f = [0.0; N];
-            for i in 0..N {
-                f[i] = (0..N)
+            for i in 0..n {
+                f[i] = (0..n)
                     .map(|k| self.b[k][i] * self.w[k] * (sc.goal[s][k] - zf[k]))
                     .sum();
             }
             // Warm start: the previous plan shifted by one step.
-            a[s][..N - 1].copy_from_slice(&self.a[s][1..]);
-            a[s][N - 1] = 0.0;
-            for i in 0..N {
+            a[s][..n - 1].copy_from_slice(&self.a[s][1..n]);
+            a[s][n - 1] = 0.0;
+            for i in 0..n {
                 a[s][i] = a[s][i].clamp(-amax, amax);
             }
             fs[s] = f;
@@ -210,13 +234,13 @@ impl Planner {
         }
         for s in 0..ns {
             // Gradient g = H a - f, kept up to date.
-            for i in 0..N {
-                g[s][i] = (0..N).map(|j| self.h[i][j] * a[s][j]).sum::<f64>() - fs[s][i];
+            for i in 0..n {
+                g[s][i] = (0..n).map(|j| self.h[i][j] * a[s][j]).sum::<f64>() - fs[s][i];
             }
         }
         let sweeps = if ns == 1 { SWEEPS } else { SWEEPS_TREE };
         for _ in 0..sweeps {
-            for i in 0..N {
+            for i in 0..n {
                 let hii = self.h[i][i];
                 if i < shared {
                     // A common step: the expected gradient over scenarios
@@ -227,7 +251,7 @@ impl Planner {
                     if d != 0.0 {
                         for s in 0..ns {
                             a[s][i] += d;
-                            for j in 0..N {
+                            for j in 0..n {
                                 g[s][j] += self.h[j][i] * d;
                             }
                         }
@@ -238,7 +262,7 @@ impl Planner {
                         let d = new - a[s][i];
                         if d != 0.0 {
                             a[s][i] = new;
-                            for j in 0..N {
+                            for j in 0..n {
                                 g[s][j] += self.h[j][i] * d;
                             }
                         }
@@ -299,6 +323,7 @@ mod tests {
             accel_max_um_per_s2: 5000.0,
             trust_s: 0.2,
             accel_cost_um2: 0.1,
+            steps: 32,
         }
     }
 

@@ -324,6 +324,11 @@ fn set_path(doc: &mut toml::Value, path: &str, value: f64) -> Result<(), Experim
             toml::Value::Integer(value as i64)
         }
         toml::Value::Integer(_) => return Err(unknown("this setting takes whole numbers")),
+        // A switch is swept as 0 (off) and 1 (on).
+        toml::Value::Boolean(_) if value == 0.0 || value == 1.0 => {
+            toml::Value::Boolean(value == 1.0)
+        }
+        toml::Value::Boolean(_) => return Err(unknown("a switch takes 0 (off) or 1 (on)")),
         _ => return Err(unknown("not a number")),
     };
     Ok(())
@@ -416,12 +421,19 @@ mod tests {
         let c = apply(&base, &p).unwrap();
         assert_eq!(c.twin.robot.latency_s, 0.15);
         assert_eq!(c.twin.timing.stall_s, [0.1, 0.5]);
+        let mut pred = base.clone();
+        pred.controller = crate::ControllerConfig::Predictive(Default::default());
         let one = |path: &str, value: f64| Point {
             settings: vec![Setting {
                 path: path.into(),
                 value,
             }],
         };
+        let on = apply(&pred, &one("controller.identify_robot", 1.0)).unwrap();
+        assert!(
+            matches!(on.controller, crate::ControllerConfig::Predictive(p) if p.identify_robot)
+        );
+        assert!(apply(&pred, &one("controller.identify_robot", 0.5)).is_err());
         for (path, v) in [
             ("twin.robot.latency", 0.1),
             ("twin.robot.latency_s.x", 0.1),

@@ -4,6 +4,7 @@
 use super::anchor::{Engagement, SpeedSum};
 use super::robot::{SentCommand, StillReadings, LOG};
 use super::{OuterRef, PredictiveController};
+use crate::planner::Planner;
 use crate::Controller;
 use mocomp_core::{TipPosition, TipVelocity, UM_PER_MM};
 use mocomp_perception::ScanMeasurement;
@@ -90,14 +91,14 @@ impl Controller for PredictiveController {
         if now_s - self.est.time_s() > self.p.coast_max_s {
             return None;
         }
-        self.est.predict(now_s + self.p.horizon_s).map(|x| x.1)
+        self.est.predict(now_s + self.horizon_s()).map(|x| x.1)
     }
 
     fn retina_prediction_um(&self, now_s: f64) -> Option<f64> {
         if now_s - self.est.time_s() > self.p.coast_max_s {
             return None;
         }
-        self.est.predict(now_s + self.p.horizon_s).map(|x| x.0)
+        self.est.predict(now_s + self.horizon_s()).map(|x| x.0)
     }
 
     fn sent(&mut self, now_s: f64, v: TipVelocity) {
@@ -116,6 +117,11 @@ impl Controller for PredictiveController {
         self.last_robot = None;
         self.last_cmd_um_per_s = 0.0;
         self.last_t_s = f64::NAN;
+        if self.robot_m != self.p.robot_model() {
+            self.robot_m = self.p.robot_model();
+            self.planner = Planner::new(self.p.planner_model());
+        }
+        self.id.reset();
         self.planner.reset();
         self.sent_log = [SentCommand::NONE; LOG];
         self.model_v_um_per_s = 0.0;

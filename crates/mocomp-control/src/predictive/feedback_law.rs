@@ -10,7 +10,7 @@ use mocomp_core::{TipVelocity, UM_PER_MM};
 impl PredictiveController {
     /// The feedforward-plus-PI velocity command at `now_s`.
     pub(super) fn feedback_command(&mut self, now_s: f64, s: &CommandState) -> TipVelocity {
-        let h = self.p.horizon_s;
+        let h = self.horizon_s();
         let z_pred = s.z_robot + self.last_cmd_um_per_s * h;
         let e = (s.r_h - s.k) - z_pred;
         self.integrate(e, s.dt);
@@ -22,7 +22,7 @@ impl PredictiveController {
         let v_ff = s.v_now + w * (s.v_h - s.v_now);
         let mut v = v_ff + self.p.kp_per_s * e + self.p.ki_per_s2 * self.integral_um;
         let vmax = self.p.speed_max_mm_per_s * UM_PER_MM;
-        let amax = self.p.accel_max_mm_per_s2 * UM_PER_MM;
+        let amax = self.accel_max_um_per_s2();
         if s.dt > 0.0 {
             let dv = amax * s.dt;
             v = v.clamp(self.last_cmd_um_per_s - dv, self.last_cmd_um_per_s + dv);

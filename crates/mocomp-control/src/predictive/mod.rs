@@ -33,6 +33,7 @@
 mod anchor;
 mod controller;
 mod feedback_law;
+mod identify;
 mod params;
 mod planner_law;
 mod robot;
@@ -45,6 +46,7 @@ use crate::estimator::RetinaEstimator;
 use crate::planner::Planner;
 use crate::ControlError;
 use anchor::{AnchorRefine, Engagement, SpeedSum};
+use identify::{RobotIdentifier, RobotModel};
 use mocomp_core::{TipPosition, TipVelocity, UM_PER_MM};
 use robot::{SentCommand, StillReadings, LOG};
 
@@ -61,6 +63,10 @@ pub struct PredictiveController {
     last_cmd_um_per_s: f64,
     last_t_s: f64,
     planner: Planner,
+    /// The robot model in use: the configured one, or the identified one.
+    robot_m: RobotModel,
+    /// Online identification of the robot (`identify_robot`).
+    id: Box<RobotIdentifier>,
     /// Commands sent, newest last, for the robot model.
     sent_log: [SentCommand; LOG],
     /// The robot model's actual velocity (um/s) at `model_t_s`.
@@ -121,6 +127,8 @@ impl PredictiveController {
             last_cmd_um_per_s: 0.0,
             last_t_s: f64::NAN,
             planner: Planner::new(p.planner_model()),
+            robot_m: p.robot_model(),
+            id: Box::new(RobotIdentifier::new()),
             sent_log: [SentCommand::NONE; LOG],
             model_v_um_per_s: 0.0,
             model_t_s: f64::NAN,
@@ -167,7 +175,7 @@ impl PredictiveController {
         if !self.est.is_ready() || now_s - self.est.time_s() > self.p.coast_max_s {
             return None;
         }
-        let h = self.p.horizon_s;
+        let h = self.horizon_s();
         let sd = self.p.coast_sd_max_um;
         let (Some(now), Some(ahead)) = (
             self.est.predict_confidently(now_s, sd),
@@ -194,6 +202,39 @@ impl PredictiveController {
             k,
             dt,
         })
+    }
+
+    /// Command-to-effect horizon, s: the configured one, or the identified
+    /// robot's latency plus time constant.
+    fn horizon_s(&self) -> f64 {
+        if self.robot_m == self.p.robot_model() {
+            self.p.horizon_s
+        } else {
+            self.robot_m.latency_s + self.robot_m.tau_s
+        }
+    }
+
+    /// The acceleration limit of the commands, um/s^2: the configured one,
+    /// or the identified robot's where lower.
+    fn accel_max_um_per_s2(&self) -> f64 {
+        self.p
+            .accel_max_mm_per_s2
+            .min(self.robot_m.accel_max_mm_per_s2)
+            * UM_PER_MM
+    }
+
+    /// Feeds an encoder reading to the identifier and, with
+    /// `identify_robot`, adopts a newly identified model (the planner is
+    /// rebuilt for it: no allocation, a few tens of microseconds).
+    fn identify(&mut self, r: TipPosition) {
+        if !self.p.identify_robot {
+            return;
+        }
+        self.id.update(r.t_s, r.z_um, &self.sent_log);
+        if let Some(m) = self.id.model().filter(|m| *m != self.robot_m) {
+            self.robot_m = m;
+            self.planner = self.planner.remodelled(self.p.planner_model_for(m));
+        }
     }
 
     /// Integrates the position error `e` over `dt`, clamped so that the

@@ -1,7 +1,8 @@
 //! Parameters of the predictive controller and their ranges.
 
+use super::identify::RobotModel;
 use crate::estimator::EstimatorParams;
-use crate::planner::PlannerModel;
+use crate::planner::{PlannerModel, PLAN_STEPS};
 use crate::{check, ControlError};
 use mocomp_core::UM_PER_MM;
 use serde::{Deserialize, Serialize};
@@ -60,8 +61,17 @@ pub struct PredictiveParams {
     pub robot_latency_s: f64,
     /// The robot model of the planner: velocity time constant, s.
     pub robot_tau_s: f64,
+    /// Identify the robot's latency, time constant and acceleration limit
+    /// online from the encoder against the commands (`identify.rs`) and
+    /// use them instead of `robot_latency_s`, `robot_tau_s`, `horizon_s`
+    /// (their sum) and, where lower, `accel_max_mm_per_s2`; until the robot
+    /// has moved enough to tell, the configured ones.
+    pub identify_robot: bool,
     /// Planner: weights along the plan fall off with this time constant, s.
     pub plan_trust_s: f64,
+    /// Planner: how far ahead it plans, s (whole command periods, at most
+    /// `PLAN_STEPS` of them).
+    pub plan_horizon_s: f64,
     /// Planner: cost of a full-acceleration step, um^2 (smoothness).
     pub plan_accel_cost_um2: f64,
     /// Engage only at a turning point after which the predicted retinal
@@ -110,7 +120,9 @@ impl Default for PredictiveParams {
             planner: true,
             robot_latency_s: 0.02,
             robot_tau_s: 0.03,
+            identify_robot: false,
             plan_trust_s: 0.2,
+            plan_horizon_s: 0.32,
             plan_accel_cost_um2: 0.1,
             engage_quiet_s: 0.15,
             engage_settled_scans: 5,
@@ -175,6 +187,12 @@ impl PredictiveParams {
         check("controller.robot_latency_s", self.robot_latency_s, 0.0, 0.2)?;
         check("controller.robot_tau_s", self.robot_tau_s, 1e-3, 1.0)?;
         check("controller.plan_trust_s", self.plan_trust_s, 0.01, 10.0)?;
+        check(
+            "controller.plan_horizon_s",
+            self.plan_horizon_s,
+            0.001,
+            10.0,
+        )?;
         check("controller.engage_quiet_s", self.engage_quiet_s, 0.0, 1.0)?;
         check(
             "controller.plan_scenario_scale",
@@ -211,13 +229,30 @@ impl PredictiveParams {
 
     /// The planner's robot model and cost, in the planner's units.
     pub(super) fn planner_model(&self) -> PlannerModel {
-        PlannerModel {
-            dt_s: self.command_period_s,
+        self.planner_model_for(self.robot_model())
+    }
+
+    /// The configured robot model.
+    pub(super) fn robot_model(&self) -> RobotModel {
+        RobotModel {
             latency_s: self.robot_latency_s,
             tau_s: self.robot_tau_s,
-            accel_max_um_per_s2: self.accel_max_mm_per_s2 * UM_PER_MM,
+            accel_max_mm_per_s2: self.accel_max_mm_per_s2,
+        }
+    }
+
+    /// The planner's model and cost for robot `m` (its acceleration limit
+    /// capped by the configured one).
+    pub(super) fn planner_model_for(&self, m: RobotModel) -> PlannerModel {
+        PlannerModel {
+            dt_s: self.command_period_s,
+            latency_s: m.latency_s,
+            tau_s: m.tau_s,
+            accel_max_um_per_s2: self.accel_max_mm_per_s2.min(m.accel_max_mm_per_s2) * UM_PER_MM,
             trust_s: self.plan_trust_s,
             accel_cost_um2: self.plan_accel_cost_um2,
+            steps: ((self.plan_horizon_s / self.command_period_s).round() as usize)
+                .clamp(1, PLAN_STEPS),
         }
     }
 }

@@ -31,7 +31,7 @@ impl PredictiveController {
         };
         // The plan assumed a full step since the last command; after a
         // shorter one, change the command only as fast as allowed.
-        let dv = self.p.accel_max_mm_per_s2 * UM_PER_MM * dt;
+        let dv = self.accel_max_um_per_s2() * dt;
         let u = u.clamp(self.last_cmd_um_per_s - dv, self.last_cmd_um_per_s + dv);
         // No integral term: the plan starts from the last command and
         // corrects the measured position error itself (an integral on top
@@ -47,14 +47,15 @@ impl PredictiveController {
     /// the integral term and the limits; `None` without a prediction.
     fn planned(&mut self, now_s: f64, z_robot: f64, k: f64, r_now: f64) -> Option<f64> {
         let dt = self.p.command_period_s;
+        let n = self.planner.steps();
         let mut sc = Scenarios::one(&[0.0; PLAN_STEPS]);
         if !self
             .est
-            .predict_path(now_s, dt, self.p.coast_sd_max_um, &mut sc.goal[0])
+            .predict_path(now_s, dt, self.p.coast_sd_max_um, &mut sc.goal[0][..n])
         {
             return None;
         }
-        for g in sc.goal[0].iter_mut() {
+        for g in sc.goal[0][..n].iter_mut() {
             *g -= k;
         }
         self.add_scenarios(r_now - k, &mut sc);
@@ -81,13 +82,14 @@ impl PredictiveController {
             return;
         }
         let dt = self.p.command_period_s;
+        let n = self.planner.steps();
         sc.p[0] = 2.0;
         sc.shared = ((self.p.plan_shared_s / dt).round() as usize).max(1);
         if scale > 0.0 {
             for f in [1.0 - scale, 1.0 + scale] {
                 let s = sc.n;
                 sc.goal[s] = sc.goal[0];
-                for g in sc.goal[s].iter_mut() {
+                for g in sc.goal[s][..n].iter_mut() {
                     *g = g_now + f * (*g - g_now);
                 }
                 sc.p[s] = 1.0;
@@ -104,16 +106,16 @@ impl PredictiveController {
                 if q <= -1.0 {
                     return g_now;
                 }
-                let q = q.min((PLAN_STEPS - 1) as f64);
+                let q = q.min((n - 1) as f64);
                 let i = q.floor();
                 let f = q - i;
                 let lo = if i < 0.0 { g_now } else { g0[i as usize] };
-                let hi = g0[((i + 1.0) as usize).min(PLAN_STEPS - 1)];
+                let hi = g0[((i + 1.0) as usize).min(n - 1)];
                 lo + f * (hi - lo)
             };
             for f in [1.0 - rate, 1.0 + rate] {
                 let s = sc.n;
-                for (j, g) in sc.goal[s].iter_mut().enumerate() {
+                for (j, g) in sc.goal[s][..n].iter_mut().enumerate() {
                     *g = at((j + 1) as f64 * f - 1.0);
                 }
                 sc.p[s] = 1.0;

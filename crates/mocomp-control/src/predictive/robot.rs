@@ -6,7 +6,7 @@ use super::PredictiveController;
 use mocomp_core::TipPosition;
 
 /// Commands remembered for the robot model (covers its latency).
-pub(super) const LOG: usize = 16;
+pub(super) const LOG: usize = 32;
 
 /// A command sent to the robot.
 #[derive(Debug, Clone, Copy)]
@@ -45,7 +45,7 @@ impl StillReadings {
 impl PredictiveController {
     /// The command the robot acts on at `t_s` (sent one latency earlier).
     pub(super) fn command_at(&self, t_s: f64) -> f64 {
-        let s = t_s - self.p.robot_latency_s;
+        let s = t_s - self.robot_m.latency_s;
         self.sent_log
             .iter()
             .rev()
@@ -68,7 +68,7 @@ impl PredictiveController {
         while t < now_s {
             let h = (now_s - t).min(0.002);
             let c = self.command_at(t + 0.5 * h);
-            let a = 1.0 - (-h / self.p.robot_tau_s).exp();
+            let a = 1.0 - (-h / self.robot_m.tau_s).exp();
             self.model_v_um_per_s += a * (c - self.model_v_um_per_s);
             t += h;
         }
@@ -98,6 +98,7 @@ impl PredictiveController {
             self.last_cmd_um_per_s
         };
         if let Some(r) = robot.filter(|r| r.z_um.is_finite() && r.t_s.is_finite()) {
+            self.identify(r);
             self.note_still(r);
             self.last_robot = Some(r);
             return Some(r.z_um + v * (now_s - r.t_s).max(0.0));
@@ -111,7 +112,7 @@ impl PredictiveController {
     /// it may still be acting on (one latency plus ten time constants) was
     /// zero, and the model says it stopped.
     pub(super) fn note_still(&mut self, r: TipPosition) {
-        let settle = self.p.robot_latency_s + 10.0 * self.p.robot_tau_s;
+        let settle = self.robot_m.latency_s + 10.0 * self.robot_m.tau_s;
         if r.t_s == self.still_um.last_t_s {
             return;
         }
