@@ -74,7 +74,7 @@ fn the_paper_controller_holds_as_before() {
 #[test]
 fn the_predictive_controller_holds_as_before() {
     let cfg = config("paper-fig4a", Some(true), 1, Some(6.0));
-    check(&cfg, 0x3244_3b2b_4116_c572, 0xdd66_2f41_6890_59c6);
+    check(&cfg, 0x9d91_72b5_1927_e3c0, 0x33cc_92a0_56ec_1fbe);
     let cfg = config("physio-seated", Some(true), 2, Some(6.0));
     check(&cfg, 0xc0f8_89ac_228f_1647, 0xb862_b59d_f619_6912);
 }
@@ -82,7 +82,7 @@ fn the_predictive_controller_holds_as_before() {
 #[test]
 fn injections_with_faults_run_as_before() {
     let cfg = config("faults-2", None, 1, None);
-    check(&cfg, 0xc293_b932_373d_cdd2, 0x972c_aafa_2002_050a);
+    check(&cfg, 0x0273_8887_4fc6_1234, 0x3d6e_855c_bdd5_eb2f);
     let cfg = config("injection-2", Some(false), 3, None);
     check(&cfg, 0x97cd_1c6f_4e16_6247, 0xb531_a297_7e18_a566);
 }

@@ -169,13 +169,23 @@ impl RobotIdentifier {
         }
     }
 
-    /// Moves to the best candidate when it is clearly better.
+    /// Moves to the best candidate when it is clearly better. Of the
+    /// acceleration limits at the best latency and time constant, the
+    /// largest within `1 / SWITCH_RATIO` of the best score: a limit the
+    /// commands never reach is not seen in the readings, and a slightly
+    /// better score of a lower one is then noise (unmodelled friction)
+    /// that would slow the planner for nothing (physio-supine on the
+    /// sourced twin picked 2 mm/s^2 instead of 5 and erred 49 um).
     fn select(&mut self) {
         let mut best = 0;
         for i in 1..NM {
             if self.score[i] < self.score[best] {
                 best = i;
             }
+        }
+        let base = best - best % NA;
+        if let Some(i) = (base..best).find(|&i| self.score[i] * SWITCH_RATIO <= self.score[best]) {
+            best = i;
         }
         match self.current {
             Some(c) if self.score[best] >= SWITCH_RATIO * self.score[c] => {}

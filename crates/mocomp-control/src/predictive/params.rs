@@ -120,7 +120,7 @@ impl Default for PredictiveParams {
             planner: true,
             robot_latency_s: 0.02,
             robot_tau_s: 0.03,
-            identify_robot: false,
+            identify_robot: true,
             plan_trust_s: 0.2,
             plan_horizon_s: 0.32,
             plan_accel_cost_um2: 0.1,
@@ -242,17 +242,24 @@ impl PredictiveParams {
     }
 
     /// The planner's model and cost for robot `m` (its acceleration limit
-    /// capped by the configured one).
+    /// capped by the configured one). A robot with less acceleration than
+    /// configured needs proportionally longer for the same change of
+    /// speed, so the plan looks ahead that much further, and further by
+    /// any latency beyond the configured one (the plan's first steps are
+    /// commands already in flight), up to `PLAN_STEPS`: a plan shorter than
+    /// the manoeuvre brakes too late and overshoots.
     pub(super) fn planner_model_for(&self, m: RobotModel) -> PlannerModel {
+        let accel = self.accel_max_mm_per_s2.min(m.accel_max_mm_per_s2);
+        let horizon_s = self.plan_horizon_s * self.accel_max_mm_per_s2 / accel
+            + (m.latency_s - self.robot_latency_s).max(0.0);
         PlannerModel {
             dt_s: self.command_period_s,
             latency_s: m.latency_s,
             tau_s: m.tau_s,
-            accel_max_um_per_s2: self.accel_max_mm_per_s2.min(m.accel_max_mm_per_s2) * UM_PER_MM,
+            accel_max_um_per_s2: accel * UM_PER_MM,
             trust_s: self.plan_trust_s,
             accel_cost_um2: self.plan_accel_cost_um2,
-            steps: ((self.plan_horizon_s / self.command_period_s).round() as usize)
-                .clamp(1, PLAN_STEPS),
+            steps: ((horizon_s / self.command_period_s).round() as usize).clamp(1, PLAN_STEPS),
         }
     }
 }
