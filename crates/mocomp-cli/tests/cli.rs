@@ -485,3 +485,47 @@ fn a_closed_output_pipe_is_not_a_panic() {
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(!err.contains("panicked"), "stderr: {err}");
 }
+
+/// `mocomp floor`: a row per seed with the achieved max, the floor at the
+/// twin's limits (never above what the run achieved, and falling with a
+/// larger acceleration limit) and the error of not moving; bad values
+/// exit 2.
+#[test]
+fn floor_prints_the_floor_beside_the_achieved_error() {
+    let out = mocomp(&[
+        "floor",
+        "physio-seated",
+        "--duration",
+        "8",
+        "--controller",
+        "predictive",
+        "--accel",
+        "1,20",
+    ]);
+    let s = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        out.status.success(),
+        "{s}{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let row: Vec<f64> = s
+        .lines()
+        .find(|l| l.trim_start().starts_with("1 "))
+        .unwrap_or_else(|| panic!("no row for seed 1 in {s}"))
+        .split_whitespace()
+        .map(|x| x.parse().unwrap())
+        .collect();
+    // seed, max, RMS, floor, ratio, @1, @20, still.
+    assert_eq!(row.len(), 8, "{s}");
+    let (max, floor, at1, at20, still) = (row[1], row[3], row[5], row[6], row[7]);
+    assert!(floor > 0.0 && floor <= max, "{s}");
+    assert!(at1 >= floor && at20 <= floor && at1 < still, "{s}");
+    assert_user_error(
+        &mocomp(&["floor", "paper-fig4a", "--accel", "0"]),
+        "--accel",
+    );
+    assert_user_error(
+        &mocomp(&["floor", "paper-fig4a", "--seeds", "0"]),
+        "--seeds",
+    );
+}
