@@ -32,6 +32,18 @@ pub enum ControlError {
     Param(String),
 }
 
+/// Where the task has put the needle tip when compensation starts. The
+/// task knows it (hold above the retina, or compensate after an insertion);
+/// one scan does not: a gap-filled ILM under the tip can put a tip 300 um
+/// above the retina "inside" it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum TipPlace {
+    /// Above the ILM (holding a distance).
+    AboveRetina,
+    /// Inside the retina (after an insertion, while injecting).
+    InRetina,
+}
+
 /// A motion-compensation controller, updated once per processed B5-scan.
 pub trait Controller: Send {
     /// Short name for logs and metrics.
@@ -68,9 +80,18 @@ pub trait Controller: Send {
     }
     /// Compensation (re)starts now: the current tip-to-retina distance
     /// becomes the reference. `m` is the scan that triggered the switch
-    /// (already passed to [`Controller::observe`]). Default: forget history
-    /// and take `m` as the first reference scan, as the paper's rule does.
-    fn anchor(&mut self, now_s: f64, m: &ScanMeasurement, robot: Option<TipPosition>) {
+    /// (already passed to [`Controller::observe`]); `place`: where the task
+    /// has put the tip (above the retina to hold, inside it after an
+    /// insertion). Default: forget history and take `m` as the first
+    /// reference scan, as the paper's rule does.
+    fn anchor(
+        &mut self,
+        now_s: f64,
+        m: &ScanMeasurement,
+        robot: Option<TipPosition>,
+        place: TipPlace,
+    ) {
+        let _ = place;
         self.reset();
         let _ = self.on_scan(now_s, m, robot);
     }

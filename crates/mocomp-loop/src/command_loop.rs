@@ -15,7 +15,7 @@ use crate::engage::EngageRule;
 use crate::events::{Fired, Phase};
 use crate::LoopError;
 use mocomp_control::{
-    Controller, InsertionController, InsertionState, Reason, ReasonSet, Supervisor,
+    Controller, InsertionController, InsertionState, Reason, ReasonSet, Supervisor, TipPlace,
 };
 use mocomp_core::{TipPosition, TipVelocity};
 use mocomp_perception::ScanMeasurement;
@@ -172,7 +172,7 @@ impl CommandLoop {
     pub fn engage(&mut self, t: f64, robot: Option<TipPosition>) {
         self.phase = Phase::Hold;
         if let Some(m) = self.last_scan {
-            self.controller.anchor(t, &m, robot);
+            self.controller.anchor(t, &m, robot, TipPlace::AboveRetina);
         }
     }
 
@@ -245,7 +245,7 @@ impl CommandLoop {
                     self.phase = Phase::Inject;
                     inserted = true;
                     self.t_inject_start = t;
-                    self.controller.anchor(t, m, robot);
+                    self.controller.anchor(t, m, robot, TipPlace::InRetina);
                     self.controller
                         .on_tick(t, robot)
                         .unwrap_or(TipVelocity::ZERO)

@@ -5,7 +5,7 @@ use super::anchor::{Engagement, SpeedSum};
 use super::robot::{SentCommand, StillReadings, LOG};
 use super::{OuterRef, PredictiveController};
 use crate::planner::Planner;
-use crate::Controller;
+use crate::{Controller, TipPlace};
 use mocomp_core::{TipPosition, TipVelocity, UM_PER_MM};
 use mocomp_perception::ScanMeasurement;
 
@@ -23,8 +23,15 @@ impl Controller for PredictiveController {
         let t_prev = self.est.scan_time_s();
         self.observe(now_s, m, robot);
         if self.anchor_um.is_some() && self.outer_ref.is_none() {
+            // Inside the retina only where the task put the tip there: one
+            // scan's relative depth is not enough (physio-supine, calibrated
+            // twin, seed 4: the ILM under a tip 300 um above the retina was
+            // gap-filled 360 um too high, the depth read 0.10, and the
+            // relative-depth loop walked the needle down into the retina).
             self.outer_ref = match m.relative_depth {
-                Some(d) if d > 0.0 => Some(OuterRef::RelativeDepth(d)),
+                Some(d) if d > 0.0 && self.place == TipPlace::InRetina => {
+                    Some(OuterRef::RelativeDepth(d))
+                }
                 _ => m.tip_distance_um().map(OuterRef::Distance),
             };
         }
@@ -73,7 +80,14 @@ impl Controller for PredictiveController {
         Some(self.command(now_s, robot))
     }
 
-    fn anchor(&mut self, now_s: f64, _m: &ScanMeasurement, robot: Option<TipPosition>) {
+    fn anchor(
+        &mut self,
+        now_s: f64,
+        _m: &ScanMeasurement,
+        robot: Option<TipPosition>,
+        place: TipPlace,
+    ) {
+        self.place = place;
         self.anchor_um = None;
         self.anchor_refine = None;
         let z = robot

@@ -44,7 +44,7 @@ pub use params::PredictiveParams;
 
 use crate::estimator::RetinaEstimator;
 use crate::planner::Planner;
-use crate::ControlError;
+use crate::{ControlError, TipPlace};
 use anchor::{AnchorRefine, Engagement, SpeedSum};
 use identify::{RobotIdentifier, RobotModel};
 use mocomp_core::{TipPosition, TipVelocity, UM_PER_MM};
@@ -58,6 +58,8 @@ pub struct PredictiveController {
     anchor_um: Option<f64>,
     /// Reference of the outer loop: OCT distance or relative depth at start.
     outer_ref: Option<OuterRef>,
+    /// Where the task put the tip at the last anchoring.
+    place: TipPlace,
     integral_um: f64,
     last_robot: Option<TipPosition>,
     last_cmd_um_per_s: f64,
@@ -122,6 +124,7 @@ impl PredictiveController {
             est: RetinaEstimator::new(p.estimator)?,
             anchor_um: None,
             outer_ref: None,
+            place: TipPlace::AboveRetina,
             integral_um: 0.0,
             last_robot: None,
             last_cmd_um_per_s: 0.0,

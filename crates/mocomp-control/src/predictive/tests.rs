@@ -53,7 +53,7 @@ fn anchors_at_the_engagement_instant_on_the_mean_still_position() {
         }
         let t_e = t0 - 0.11 + 0.116;
         let m = scan(t0 - 0.11, &f, &mut rng);
-        c.anchor(t_e, &m, Some(reading(t_e, &mut rng)));
+        c.anchor(t_e, &m, Some(reading(t_e, &mut rng)), TipPlace::AboveRetina);
         let r_tick = reading(t_e + 0.009, &mut rng);
         let naive = c.est.predict(t_e + 0.009).unwrap().0 - r_tick.z_um;
         c.on_tick(t_e + 0.009, Some(r_tick));
