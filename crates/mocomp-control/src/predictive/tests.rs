@@ -128,3 +128,39 @@ fn engages_only_where_the_predicted_motion_is_slow() {
         );
     }
 }
+
+/// Where the tip is comes from the task, not from one scan: a scan whose
+/// relative depth says "inside" (a gap-filled ILM under a tip held above
+/// the retina) keeps a hold on the planner, while after an insertion the
+/// same scan starts the relative-depth loop.
+#[test]
+fn a_hold_stays_above_the_retina_whatever_one_scan_says() {
+    let f = |t: f64| 50.0 * (std::f64::consts::TAU * t / 5.0).sin();
+    for (place, planning) in [(TipPlace::AboveRetina, true), (TipPlace::InRetina, false)] {
+        let mut rng = Rng::new(5);
+        let mut c = PredictiveController::new(PredictiveParams::default()).unwrap();
+        let robot = |t: f64| {
+            Some(TipPosition {
+                t_s: t,
+                x_um: 0.0,
+                z_um: 250.0,
+            })
+        };
+        let mut t0 = 0.0;
+        while t0 < 3.0 {
+            let m = scan(t0, &f, &mut rng);
+            c.observe(t0 + 0.115, &m, robot(t0 + 0.115));
+            t0 += 0.11;
+        }
+        let m = scan(t0, &f, &mut rng);
+        c.anchor(t0 + 0.115, &m, robot(t0 + 0.115), place);
+        // The first command sets the anchor; the next scan the outer loop.
+        c.on_tick(t0 + 0.125, robot(t0 + 0.125));
+        assert!(c.anchor_um.is_some());
+        t0 += 0.11;
+        let mut inside = scan(t0, &f, &mut rng);
+        inside.relative_depth = Some(0.1);
+        c.on_scan(t0 + 0.115, &inside, robot(t0 + 0.115));
+        assert_eq!(c.planning(), planning, "{place:?}");
+    }
+}
