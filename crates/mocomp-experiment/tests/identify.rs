@@ -49,3 +49,39 @@ fn identifying_a_slow_robot_beats_planning_with_the_configured_one() {
         m_on.max_abs_error_um
     );
 }
+
+/// A wrongly segmented scan that the model in use rejects must not steer
+/// the bank because the widest, worst-scored model would accept it
+/// (`gate_credible_ratio`). A sampled consistent twin (the first set of
+/// docs/calibration/region-sets.txt), fig4a seed 1: under the any-model
+/// rule a leak at 44.4 s drove the tip 52 um off; measured with the
+/// credible-model rule: 14.0 um.
+#[test]
+fn a_wrong_scan_does_not_leak_through_the_widest_model() {
+    let cfg = |ratio: f64| {
+        ExperimentConfig::from_toml(&format!(
+            "extends = \"paper-fig4a\"\nduration_s = 47.0\n\
+             [controller]\nkind = \"predictive\"\n\
+             [controller.estimator]\ngate_credible_ratio = {ratio}\n\
+             [twin.robot]\nlatency_s = 0.08487\ntau_s = 0.05352\n\
+             accel_max_mm_per_s2 = 2.638\nlow_speed_deficit_um_per_s = 2.1\n\
+             deficit_asymmetry_um_per_s = 4.477\n\
+             [twin.timing]\nprocessing_s = 0.02006\n\
+             [faults]\nwrong_scan_rate = 0.01091\nsegmentation_jitter_rows = 0.1409\n\
+             lost_command_rate = 0.08323\n"
+        ))
+        .unwrap()
+    };
+    let any = run(&cfg(0.0), &mut |_| {})
+        .unwrap()
+        .metrics
+        .max_abs_error_um;
+    let credible = run(&cfg(30.0), &mut |_| {})
+        .unwrap()
+        .metrics
+        .max_abs_error_um;
+    assert!(
+        credible < 0.5 * any,
+        "max {credible} um with credible models only, {any} with any model"
+    );
+}

@@ -127,6 +127,7 @@ impl RetinaEstimator {
         // The innovation of the model in use (the best-scored active model:
         // the pulse model may have been dropped since the scan began).
         let (mut nu_best, mut best_score, mut best_ok) = (f64::NAN, f64::INFINITY, false);
+        let mut expects = [false; MODELS];
         for (i, kf) in kfs.iter_mut().enumerate() {
             if i == PULSE && !active {
                 continue;
@@ -141,6 +142,7 @@ impl RetinaEstimator {
             let sd = kf.innovation_sd(&m.h(&kf.x, b), r);
             let expected =
                 nu.is_finite() && (nu.abs() <= gate * sd || nu.abs() <= self.p.gate_floor_um);
+            expects[i] = expected;
             active_models += 1;
             accepting += usize::from(expected);
             if self.score[i] < best_score {
@@ -148,6 +150,14 @@ impl RetinaEstimator {
                 nu_best = nu;
                 best_ok = expected;
             }
+        }
+        if self.p.gate_credible_ratio > 0.0 {
+            // Only models that predict about as well as the one in use may
+            // vouch for a sample: the widest model accepts anything.
+            let credible = self.p.gate_credible_ratio * best_score;
+            accepting = (0..MODELS)
+                .filter(|&i| expects[i] && self.score[i] <= credible)
+                .count();
         }
         let quorum = self.p.gate_quorum * active_models as f64;
         Gate {

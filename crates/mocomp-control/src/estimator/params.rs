@@ -64,6 +64,14 @@ pub struct EstimatorParams {
     /// this share of the active models does (0: any one of them, so the
     /// widest model decides).
     pub gate_quorum: f64,
+    /// Only models whose score is at most this times the best one's count
+    /// towards plausibility besides the model in use (0: every model).
+    /// Why: the widest model (a kinematic one with large process noise)
+    /// accepts almost anything, so under the any-model rule a wrongly
+    /// segmented scan that the model in use rejects still steers the bank
+    /// (calibrated set 1, fig4a seed 1: 52 um). 30 keeps a jittered beat
+    /// that only a nearly-as-good model expects (a ratio of 4 rejected it).
+    pub gate_credible_ratio: f64,
     /// Re-initialise after this many fully rejected scans.
     pub reacquire_after: u32,
     /// Scans after a (re-)initialisation before the bank counts as locked
@@ -111,6 +119,7 @@ impl Default for EstimatorParams {
             gate_sigmas: 5.0,
             gate_floor_um: 6.0,
             gate_quorum: 0.0,
+            gate_credible_ratio: 30.0,
             reacquire_after: 4,
             lock_scans: 25,
             lock_rms_um: 1.0,
@@ -183,6 +192,12 @@ impl EstimatorParams {
         check("estimator.gate_sigmas", self.gate_sigmas, 1.0, 100.0)?;
         check("estimator.gate_floor_um", self.gate_floor_um, 0.0, 1e4)?;
         check("estimator.gate_quorum", self.gate_quorum, 0.0, 1.0)?;
+        check(
+            "estimator.gate_credible_ratio",
+            self.gate_credible_ratio,
+            0.0,
+            1e6,
+        )?;
         check("estimator.lock_scans", self.lock_scans as f64, 0.0, 1e4)?;
         check("estimator.lock_rms_um", self.lock_rms_um, 0.0, 1e4)?;
         check(
