@@ -8,6 +8,9 @@ use clap::Args;
 use mocomp_experiment::floor::{floor, RobotLimits};
 use mocomp_experiment::{run_with, ExperimentConfig, Phase, TaskConfig};
 
+/// Below this floor (um) the ratio achieved / floor is not printed.
+const RATIO_FLOOR_MIN_UM: f64 = 0.5;
+
 /// `mocomp floor` arguments.
 #[derive(Args)]
 pub(crate) struct FloorArgs {
@@ -78,13 +81,15 @@ pub(crate) fn run(a: &FloorArgs) -> Result<()> {
             )));
         };
         let m = &out.metrics;
+        // A ratio to a floor of nearly nothing says nothing.
+        let ratio = if f.max_error_um >= RATIO_FLOOR_MIN_UM {
+            format!("{:.2}", m.max_abs_error_um / f.max_error_um)
+        } else {
+            "-".to_string()
+        };
         print!(
-            "{:>6} {:>10.2} {:>10.2} {:>10.2} {:>8.2}",
-            c.seed,
-            m.max_abs_error_um,
-            m.rms_error_um,
-            f.max_error_um,
-            m.max_abs_error_um / f.max_error_um.max(mocomp_experiment::floor::FLOOR_TOL_UM)
+            "{:>6} {:>10.2} {:>10.2} {:>10.2} {:>8}",
+            c.seed, m.max_abs_error_um, m.rms_error_um, f.max_error_um, ratio
         );
         for x in &a.accel {
             print!(" {:>9.2}", at(*x).map_or(f64::NAN, |f| f.max_error_um));

@@ -513,7 +513,8 @@ fn floor_prints_the_floor_beside_the_achieved_error() {
         .find(|l| l.trim_start().starts_with("1 "))
         .unwrap_or_else(|| panic!("no row for seed 1 in {s}"))
         .split_whitespace()
-        .map(|x| x.parse().unwrap())
+        // The ratio is `-` where the floor is nearly nothing.
+        .map(|x| x.parse().unwrap_or(f64::NAN))
         .collect();
     // seed, max, RMS, floor, ratio, @1, @20, still.
     assert_eq!(row.len(), 8, "{s}");
