@@ -131,8 +131,8 @@ impl Planner {
     /// (a new robot model mid-run should not restart the plan from rest).
     pub fn remodelled(&self, m: PlannerModel) -> Self {
         let mut p = Self::new(m);
+        let n = p.n.min(self.n);
         for (new, old) in p.a.iter_mut().zip(&self.a) {
-            let n = p.n.min(self.n);
             new[..n].copy_from_slice(&old[..n]);
         }
         p

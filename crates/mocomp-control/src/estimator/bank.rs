@@ -123,7 +123,7 @@ impl RetinaEstimator {
         let r = self.p.meas_sd_um.powi(2);
         let gate = self.p.gate_sigmas;
         let dt = t - self.t_s;
-        let (mut accepting, mut active_models) = (0usize, 0usize);
+        let mut active_models = 0usize;
         // The innovation of the model in use (the best-scored active model:
         // the pulse model may have been dropped since the scan began).
         let (mut nu_best, mut best_score, mut best_ok) = (f64::NAN, f64::INFINITY, false);
@@ -144,21 +144,19 @@ impl RetinaEstimator {
                 nu.is_finite() && (nu.abs() <= gate * sd || nu.abs() <= self.p.gate_floor_um);
             expects[i] = expected;
             active_models += 1;
-            accepting += usize::from(expected);
             if self.score[i] < best_score {
                 best_score = self.score[i];
                 nu_best = nu;
                 best_ok = expected;
             }
         }
-        if self.p.gate_credible_ratio > 0.0 {
-            // Only models that predict about as well as the one in use may
-            // vouch for a sample: the widest model accepts anything.
-            let credible = self.p.gate_credible_ratio * best_score;
-            accepting = (0..MODELS)
-                .filter(|&i| expects[i] && self.score[i] <= credible)
-                .count();
-        }
+        // Only models that predict about as well as the one in use may
+        // vouch for a sample: the widest model accepts anything (ratio 0:
+        // every model may).
+        let ratio = self.p.gate_credible_ratio;
+        let accepting = (0..MODELS)
+            .filter(|&i| expects[i] && (ratio <= 0.0 || self.score[i] <= ratio * best_score))
+            .count();
         let quorum = self.p.gate_quorum * active_models as f64;
         Gate {
             plausible: best_ok || (accepting > 0 && accepting as f64 >= quorum),

@@ -26,7 +26,7 @@
 //! No allocation after construction; a few tens of microseconds per
 //! encoder reading.
 
-use super::robot::{SentCommand, LOG};
+use super::robot::{command_in_force, SentCommand, LOG};
 
 /// Candidate latencies, s (the command period's multiples up to 0.15 s).
 const LATENCY_S: [f64; 16] = [
@@ -117,7 +117,7 @@ impl RobotIdentifier {
             // First reading, or after a long loss: start from the reading,
             // the robot settled on the command in force.
             self.z = [z_um; NM];
-            self.v = [command_at(log, t_s); NM];
+            self.v = [command_in_force(log, t_s); NM];
             self.t_s = t_s;
             return;
         }
@@ -130,7 +130,7 @@ impl RobotIdentifier {
         for _ in 0..steps as usize {
             let mid = t + 0.5 * h;
             for (li, lat) in LATENCY_S.iter().enumerate() {
-                let c = command_at(log, mid - lat);
+                let c = command_in_force(log, mid - lat);
                 for (ti, tau) in TAU_S.iter().enumerate() {
                     let k = (h / tau).min(1.0);
                     for (ai, acc) in ACCEL_MM_PER_S2.iter().enumerate() {
@@ -207,14 +207,6 @@ fn model_of(i: usize) -> RobotModel {
         tau_s: TAU_S[ti],
         accel_max_mm_per_s2: ACCEL_MM_PER_S2[ai],
     }
-}
-
-/// The command in force at `t_s` (the newest sent at or before it).
-fn command_at(log: &[SentCommand; LOG], t_s: f64) -> f64 {
-    log.iter()
-        .rev()
-        .find(|c| c.t_s <= t_s + 1e-9)
-        .map_or(0.0, |c| c.v_um_per_s)
 }
 
 #[cfg(test)]

@@ -42,15 +42,19 @@ impl StillReadings {
     };
 }
 
+/// The command in force at `t_s` in `log` (the newest sent at or before
+/// it; 0 before the first).
+pub(super) fn command_in_force(log: &[SentCommand; LOG], t_s: f64) -> f64 {
+    log.iter()
+        .rev()
+        .find(|c| c.t_s <= t_s + 1e-9)
+        .map_or(0.0, |c| c.v_um_per_s)
+}
+
 impl PredictiveController {
     /// The command the robot acts on at `t_s` (sent one latency earlier).
     pub(super) fn command_at(&self, t_s: f64) -> f64 {
-        let s = t_s - self.robot_m.latency_s;
-        self.sent_log
-            .iter()
-            .rev()
-            .find(|c| c.t_s <= s + 1e-9)
-            .map_or(0.0, |c| c.v_um_per_s)
+        command_in_force(&self.sent_log, t_s - self.robot_m.latency_s)
     }
 
     /// Advances the robot model's velocity to `now_s` (1st-order response
