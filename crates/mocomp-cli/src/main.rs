@@ -352,8 +352,24 @@ fn main() -> ExitCode {
     unsafe {
         libc::signal(libc::SIGPIPE, libc::SIG_DFL);
     }
-    let cli = Cli::parse();
-    match dispatch(cli) {
+    // roslaunch appends `__name:=`, `__log:=`, remappings and private
+    // parameters to a node's command line: the nodes take them aside.
+    let mut argv: Vec<String> = std::env::args().collect();
+    let mut ros = mocomp_ros::RosArgs::default();
+    if matches!(argv.get(1).map(String::as_str), Some("node" | "twin-node")) {
+        match mocomp_ros::RosArgs::split(argv.drain(2..).collect::<Vec<_>>()) {
+            Ok((r, rest)) => {
+                ros = r;
+                argv.extend(rest);
+            }
+            Err(e) => {
+                eprintln!("error: {e}");
+                return ExitCode::from(2);
+            }
+        }
+    }
+    let cli = Cli::parse_from(argv);
+    match dispatch(cli, ros) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
             eprintln!("error: {e:#}");
@@ -366,7 +382,7 @@ fn main() -> ExitCode {
     }
 }
 
-fn dispatch(cli: Cli) -> Result<()> {
+fn dispatch(cli: Cli, ros: mocomp_ros::RosArgs) -> Result<()> {
     match cli.cmd {
         Cmd::Presets => {
             for (name, _) in presets::PRESETS {
@@ -405,8 +421,8 @@ fn dispatch(cli: Cli) -> Result<()> {
             controller,
             out,
         } => replay::run(&file, &seg, controller, out.as_deref()),
-        Cmd::Node(args) => ros_args::node(&args),
-        Cmd::TwinNode(args) => ros_args::twin_node(&args),
+        Cmd::Node(args) => ros_args::node(&args, ros),
+        Cmd::TwinNode(args) => ros_args::twin_node(&args, ros),
         Cmd::Compare {
             exp,
             seeds,

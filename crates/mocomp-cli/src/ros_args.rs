@@ -1,11 +1,15 @@
 //! `mocomp node` and `mocomp twin-node`: their arguments. The nodes
-//! themselves are `mocomp-node`'s; flags override a `--hardware` file's
-//! `[oct]`, `[robot]`, `[node]` and `[ros]` sections.
+//! themselves are `mocomp-node`'s. Settings, later ones winning: the
+//! `--hardware` file's `[oct]`, `[robot]`, `[node]` and `[ros]` sections,
+//! the node's private parameters on the parameter server and the command
+//! line's `_name:=value`, then the flags. ROS arguments (`__name:=`,
+//! `from:=to`, ...) are split off in `main` before the flags are parsed.
 
 use crate::{load_experiment, segmenters, set_controller, user, CtrlArg, SegOpts};
 use anyhow::Result;
 use clap::Args;
 use mocomp_node::{NodeConfig, NodeError, RosLink, TwinNodeSettings};
+use mocomp_ros::RosArgs;
 use std::path::PathBuf;
 
 /// How to reach ROS and which topics to use (both nodes).
@@ -88,10 +92,12 @@ pub struct NodeArgs {
     seg: SegOpts,
     #[command(flatten)]
     ros: RosOpts,
-    /// Node name (default /mocomp).
+    /// Node name (default mocomp, in $ROS_NAMESPACE; roslaunch's
+    /// `__name:=` replaces it).
     #[arg(long)]
     name: Option<String>,
-    /// Prefix of the node's own state topics (default /mocomp).
+    /// Prefix of the node's own state topics (default `~`, the node's
+    /// private namespace: /mocomp/... for the default name).
     #[arg(long)]
     state_prefix: Option<String>,
     /// Stop after this many seconds (default: run until SIGINT/SIGTERM).
@@ -128,16 +134,20 @@ pub struct NodeArgs {
 }
 
 impl NodeArgs {
-    /// The hardware file with these flags over it.
-    fn hardware(&self) -> Result<NodeConfig> {
-        let mut hw = match &self.hardware {
+    /// The hardware file.
+    fn hardware_file(&self) -> Result<NodeConfig> {
+        Ok(match &self.hardware {
             Some(p) => {
                 let text = std::fs::read_to_string(p)
                     .map_err(|e| user(format!("cannot read {}: {e}", p.display())))?;
                 NodeConfig::from_toml(&text).map_err(|e| user(format!("{}: {e}", p.display())))?
             }
             None => NodeConfig::default(),
-        };
+        })
+    }
+
+    /// These flags over `hw`, then checked.
+    fn apply_flags(&self, mut hw: NodeConfig) -> Result<NodeConfig> {
         self.ros.apply(&mut hw.ros);
         let set = |v: Option<f64>, to: &mut f64| {
             if let Some(v) = v {
@@ -176,11 +186,30 @@ fn node_err(e: NodeError) -> anyhow::Error {
 }
 
 /// `mocomp node`.
-pub fn node(a: &NodeArgs) -> Result<()> {
-    let hw = a.hardware()?;
-    let mut cfg = load_experiment(&a.config)?;
+pub fn node(a: &NodeArgs, ros: RosArgs) -> Result<()> {
+    mocomp_node::logging::init(ros.log.as_deref().map(std::path::Path::new));
+    let mut hw = a.hardware_file()?;
+    hw.ros.args = ros;
+    // The file and the flags are checked before the master is asked for
+    // the parameters; the name and the master come from them (or the ROS
+    // arguments), never from the parameters.
+    let early = a.apply_flags(hw.clone())?;
+    let params = mocomp_node::io::private_params(&early.ros, &early.node.name).map_err(node_err)?;
+    let lp = mocomp_node::params::apply(&mut hw, &params).map_err(node_err)?;
+    let hw = a.apply_flags(hw)?;
+    let mut cfg = load_experiment(lp.config.as_deref().unwrap_or(&a.config))?;
     cfg.segmenter = crate::segmenter_config(&a.seg, cfg.segmenter.clone())?;
-    if let Some(c) = a.controller {
+    let from_param = match lp.controller.as_deref().filter(|c| !c.is_empty()) {
+        Some(c) => Some(
+            <CtrlArg as clap::ValueEnum>::from_str(c, true).map_err(|_| {
+                user(format!(
+                    "parameter ~controller: unknown controller `{c}` (paper, predictive)"
+                ))
+            })?,
+        ),
+        None => None,
+    };
+    if let Some(c) = a.controller.or(from_param) {
         set_controller(&mut cfg, c);
     }
     cfg.validate().map_err(user)?;
@@ -239,8 +268,12 @@ pub struct TwinNodeArgs {
 }
 
 /// `mocomp twin-node`.
-pub fn twin_node(a: &TwinNodeArgs) -> Result<()> {
-    let mut ros = RosLink::default();
+pub fn twin_node(a: &TwinNodeArgs, args: RosArgs) -> Result<()> {
+    mocomp_node::logging::init(args.log.as_deref().map(std::path::Path::new));
+    let mut ros = RosLink {
+        args,
+        ..RosLink::default()
+    };
     a.ros.apply(&mut ros);
     let settings = TwinNodeSettings {
         ros,

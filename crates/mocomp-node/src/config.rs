@@ -66,9 +66,11 @@ impl Default for RobotConfig {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct NodeSection {
-    /// Node name.
+    /// Node name (relative to the namespace; roslaunch's `__name:=`
+    /// replaces it).
     pub name: String,
-    /// Prefix of the node's own state topics.
+    /// Prefix of the node's own state topics (`~`: the node's private
+    /// namespace, `/mocomp/...` for the default name).
     pub state_prefix: String,
     /// A B-scan (streamed) or B5-scan (whole) older than this when it
     /// could be used is stale and dropped (s).
@@ -80,8 +82,8 @@ pub struct NodeSection {
 impl Default for NodeSection {
     fn default() -> Self {
         NodeSection {
-            name: "/mocomp".into(),
-            state_prefix: "/mocomp".into(),
+            name: "mocomp".into(),
+            state_prefix: "~".into(),
             stale_after_s: 1.0,
             duration_s: None,
         }
@@ -109,6 +111,10 @@ pub struct RosLink {
     pub velocity_topic: Option<String>,
     /// Keep trying to reach the master this long (s).
     pub connect_timeout_s: f64,
+    /// The command line's ROS arguments (`__name:=`, remappings,
+    /// `_param:=`): not part of the file.
+    #[serde(skip)]
+    pub args: mocomp_ros::RosArgs,
 }
 
 impl Default for RosLink {
@@ -121,23 +127,32 @@ impl Default for RosLink {
             pose_topic: None,
             velocity_topic: None,
             connect_timeout_s: 30.0,
+            args: mocomp_ros::RosArgs::default(),
         }
     }
 }
 
 impl RosLink {
+    /// The master: the file or flag, `__master:=`, `$ROS_MASTER_URI`,
+    /// else http://localhost:11311/.
     pub fn master(&self) -> String {
         self.master_uri
             .clone()
+            .or_else(|| self.args.master.clone())
             .or_else(|| std::env::var("ROS_MASTER_URI").ok())
             .unwrap_or_else(|| "http://localhost:11311/".into())
     }
+    /// The address others reach us at: the file or flag, `__ip:=` /
+    /// `__hostname:=`, `$ROS_IP`, `$ROS_HOSTNAME`, else the host name.
     pub fn host(&self) -> String {
-        self.ros_ip
-            .clone()
-            .or_else(|| std::env::var("ROS_IP").ok())
-            .or_else(|| std::env::var("ROS_HOSTNAME").ok())
-            .unwrap_or_else(|| "127.0.0.1".into())
+        mocomp_ros::default_host(self.ros_ip.as_deref().or(self.args.host.as_deref()))
+    }
+    /// The node's names: `name` under `__name:=`, `__ns:=` or
+    /// `$ROS_NAMESPACE`, with the command line's remappings.
+    pub fn names(&self, name: &str) -> Result<mocomp_ros::Names, NodeError> {
+        let env_ns = std::env::var("ROS_NAMESPACE").ok();
+        mocomp_ros::Names::new(name, &self.args, env_ns.as_deref())
+            .map_err(|e| NodeError::Config(e.to_string()))
     }
     pub fn pose_topic(&self) -> String {
         self.pose_topic.clone().unwrap_or_else(|| {

@@ -6,6 +6,26 @@ use crate::NodeError;
 use mocomp_core::TipVelocity;
 use mocomp_ros::msg::{Header, PoseStamped, Quaternion, Time, Transform, TwistStamped, Vector3};
 use mocomp_ros::{Node, NodeOptions, Publisher, RosError, Subscriber};
+
+/// The panic hook: zero velocity on every velocity publisher installed,
+/// then the default hook. Installed once per process.
+pub fn install_panic_stop(stop: mocomp_ros::EmergencyMessage) {
+    static STOPS: std::sync::Mutex<Vec<mocomp_ros::EmergencyMessage>> =
+        std::sync::Mutex::new(Vec::new());
+    static HOOK: std::sync::Once = std::sync::Once::new();
+    STOPS.lock().unwrap_or_else(|p| p.into_inner()).push(stop);
+    HOOK.call_once(|| {
+        let default = std::panic::take_hook();
+        std::panic::set_hook(Box::new(move |info| {
+            if let Ok(stops) = STOPS.try_lock() {
+                for s in stops.iter() {
+                    s.send(Duration::from_millis(100));
+                }
+            }
+            default(info);
+        }));
+    });
+}
 use std::collections::BTreeMap;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
@@ -38,9 +58,11 @@ pub fn shutdown_requested() -> bool {
     SHUTDOWN.load(Ordering::SeqCst)
 }
 
-/// Connects, retrying while the master is not up.
+/// Connects, retrying while the master is not up. `name` is resolved
+/// under the command line's ROS arguments and `$ROS_NAMESPACE`.
 pub fn connect(link: &RosLink, name: &str) -> Result<Node, NodeError> {
     let mut o = NodeOptions::new(&link.master(), name);
+    o.names = link.names(name)?;
     o.host = link.host();
     let t0 = Instant::now();
     let mut said = false;
@@ -51,8 +73,9 @@ pub fn connect(link: &RosLink, name: &str) -> Result<Node, NodeError> {
                 if t0.elapsed().as_secs_f64() < link.connect_timeout_s && !shutdown_requested() =>
             {
                 if !said {
-                    eprintln!(
-                        "{name}: {e}; retrying for up to {:.0} s",
+                    log::warn!(
+                        "{}: {e}; retrying for up to {:.0} s",
+                        o.names.node(),
                         link.connect_timeout_s
                     );
                     said = true;
@@ -101,6 +124,13 @@ impl VelocityOut {
                     angular: Vector3::default(),
                 })
             }
+        }
+    }
+    /// Zero velocity, pre-encoded for the panic path.
+    pub fn emergency(&self) -> mocomp_ros::EmergencyMessage {
+        match self {
+            VelocityOut::Authors(p) => p.emergency(&Vector3::default()),
+            VelocityOut::Crtk(p, _) => p.emergency(&TwistStamped::default()),
         }
     }
     /// Zero velocity, several times: a single stop can be lost (authors).
@@ -182,9 +212,24 @@ impl Problems {
         let n = self.counts.entry(reason.to_string()).or_insert(0);
         *n += 1;
         if *n <= 3 {
-            eprintln!("{who}: {reason}: {detail}");
+            log::warn!("{who}: {reason}: {detail}");
         } else if *n == 4 {
-            eprintln!("{who}: {reason}: (further ones counted, not printed)");
+            log::warn!("{who}: {reason}: (further ones counted, not logged)");
         }
     }
+}
+
+/// The node's private parameters: the parameter server's `~` tree
+/// (flattened to `a/b` names), then the command line's `_name:=value`.
+pub fn private_params(
+    link: &RosLink,
+    name: &str,
+) -> Result<Vec<(String, mocomp_ros::xmlrpc::Value)>, NodeError> {
+    let node = connect(link, name)?;
+    let mut out = Vec::new();
+    if let Some(tree) = node.get_param("~")? {
+        crate::params::flatten("", &tree, &mut out);
+    }
+    out.extend(link.args.params.iter().cloned());
+    Ok(out)
 }

@@ -15,7 +15,9 @@
 
 pub mod config;
 pub mod io;
+pub mod logging;
 pub mod node;
+pub mod params;
 pub mod twin_node;
 pub mod worker;
 

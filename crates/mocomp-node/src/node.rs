@@ -90,6 +90,8 @@ struct Counts {
     scans_used: u64,
     latencies_ms: Vec<f64>,
     problems: Problems,
+    /// Bad input at the protocol level (HTTP, XML-RPC, TCPROS), by kind.
+    network: BTreeMap<String, u64>,
 }
 
 /// Checks `cfg` for the node: a hold-distance task and a segmenter that
@@ -118,8 +120,8 @@ pub fn check_loop_config(cfg: &ExperimentConfig) -> Result<(), NodeError> {
 fn as_run(cfg: &ExperimentConfig, hw: &NodeConfig) -> ExperimentConfig {
     let g = hw.oct.geometry;
     if cfg.twin.geometry != g && cfg.twin.geometry != mocomp_core::ScanGeometry::default() {
-        eprintln!(
-            "warning: the config's [twin.geometry] is not the node's: the node uses [oct.geometry] of --hardware ({} A-scans x {} rows)",
+        log::warn!(
+            "the config's [twin.geometry] is not the node's: the node uses [oct.geometry] of --hardware ({} A-scans x {} rows)",
             g.a_scans, g.rows
         );
     }
@@ -158,14 +160,26 @@ pub fn run_node(
 
     let rn = io::connect(&hw.ros, &hw.node.name)?;
     let who = rn.name().to_string();
-    let images: Subscriber<Image> = rn.subscribe(&hw.ros.image_topic, 64)?;
+    // No image bigger than the configured B-scan (4 bytes a pixel at
+    // most, plus the header) is read.
+    let max_image_bytes = g.a_scans * g.rows * 4 + 4096;
+    let images: Subscriber<Image> =
+        rn.subscribe_capped(&hw.ros.image_topic, 64, max_image_bytes)?;
     let poses = if hw.ros.crtk {
         PoseIn::Crtk(rn.subscribe(&hw.ros.pose_topic(), 64)?)
     } else {
         PoseIn::Authors(rn.subscribe(&hw.ros.pose_topic(), 64)?)
     };
     let mut vel = VelocityOut::new(&rn, &hw.ros)?;
+    io::install_panic_stop(vel.emergency());
     let mut state = StatePubs::new(&rn, &hw.node.state_prefix)?;
+    let _rosout = crate::logging::Rosout::start(
+        &rn,
+        vec![
+            images.topic().to_string(),
+            rn.resolve(&hw.ros.velocity_topic()),
+        ],
+    )?;
     let mut recorder = match record {
         Some(path) => Some(Recorder::create(
             path,
@@ -186,18 +200,20 @@ pub fn run_node(
         seed: cfg.seed,
         tool_axis: [0.0, 1.0],
     })?;
-    eprintln!(
-        "{who}: B-scans on {}, pose on {}, velocities on {} ({} controller, {} segmenter)",
+    log::info!(
+        "{who} at {}: B-scans on {}, pose on {}, velocities on {} ({} controller, {} segmenter, z_sign {})",
+        rn.uri(),
         images.topic(),
-        hw.ros.pose_topic(),
-        hw.ros.velocity_topic(),
+        rn.resolve(&hw.ros.pose_topic()),
+        rn.resolve(&hw.ros.velocity_topic()),
         cfg.controller.kind_name(),
-        cfg.segmenter.name()
+        cfg.segmenter.name(),
+        hw.robot.z_sign
     );
     if stream {
-        eprintln!("{who}: B-scans stream: each is measured as it arrives");
+        log::info!("{who}: B-scans stream: each is measured as it arrives");
     } else if loop_cfg.pipeline.stream_bscans {
-        eprintln!(
+        log::info!(
             "{who}: pipeline.stream_bscans: whole B5-scans are measured (the segmenter or the controller does not take single B-scans)"
         );
     }
@@ -212,6 +228,7 @@ pub fn run_node(
     let mut counts = Counts::default();
     let mut run = NodeLoop {
         hw,
+        node: &rn,
         who: &who,
         t0: io::wall_s(),
         stream,
@@ -242,7 +259,9 @@ pub fn run_node(
             .map(|(r, n)| (r.name().to_string(), n))
             .collect::<BTreeMap<_, _>>()
     });
+    counts.network = rn.stats().counts();
     summarise(&who, &counts, commands, supervisor, stats)?;
+    drop(_rosout);
     rn.shutdown();
     if let Some(f) = finished {
         f?;
@@ -260,9 +279,9 @@ fn summarise(
 ) -> Result<(), NodeError> {
     let mut lat = counts.latencies_ms.clone();
     let (p50, p99) = (percentile(&mut lat, 0.5), percentile(&mut lat, 0.99));
-    eprintln!(
-        "{who}: {} B5-scans, {commands} commands; latency last B-scan -> command p50 {p50:.2} ms, p99 {p99:.2} ms; problems {:?}",
-        counts.scans_used, counts.problems.counts
+    log::info!(
+        "{who}: {} B5-scans, {commands} commands; latency last B-scan -> command p50 {p50:.2} ms, p99 {p99:.2} ms; problems {:?}; network {:?}",
+        counts.scans_used, counts.problems.counts, counts.network
     );
     let Some(path) = stats else {
         return Ok(());
@@ -274,6 +293,7 @@ fn summarise(
         "latency_ms_p99": p99,
         "latency_ms": counts.latencies_ms,
         "problems": counts.problems.counts,
+        "network": counts.network,
         "supervisor": supervisor,
     });
     let text = serde_json::to_string_pretty(&s).unwrap_or_default() + "\n";
@@ -286,6 +306,7 @@ fn summarise(
 /// The node's loop state: ROS inputs to the driver.
 struct NodeLoop<'a> {
     hw: &'a NodeConfig,
+    node: &'a Node,
     who: &'a str,
     /// Wall-clock time of the node's start (s): node time is relative.
     t0: f64,
@@ -324,7 +345,14 @@ impl NodeLoop<'_> {
     ) -> Result<(), NodeError> {
         loop {
             if io::shutdown_requested() {
-                eprintln!("{}: signal received, stopping the robot", self.who);
+                log::info!("{}: signal received, stopping the robot", self.who);
+                return Ok(());
+            }
+            if let Some(why) = self.node.shutdown_requested() {
+                log::info!(
+                    "{}: shut down over ROS ({why}), stopping the robot",
+                    self.who
+                );
                 return Ok(());
             }
             let t = self.now();
@@ -375,9 +403,11 @@ impl NodeLoop<'_> {
                 driver.tick(t, plant, obs)?;
             }
             for f in driver.take_interventions() {
-                eprintln!(
+                log::warn!(
                     "{}: supervisor: {} at t = {:.3} s",
-                    self.who, f.reason, f.t_s
+                    self.who,
+                    f.reason,
+                    f.t_s
                 );
             }
             let fired = driver.command_loop().fired();

@@ -181,7 +181,7 @@ pub fn run_twin_node(cfg: &ExperimentConfig, s: &TwinNodeSettings) -> Result<(),
             tool_axis: [ax.0, ax.1],
         })?;
     }
-    eprintln!(
+    log::info!(
         "{who}: OCT on {}, robot pose on {}, commands from {} (seed {seed})",
         topics.images.topic(),
         s.ros.pose_topic(),
@@ -206,7 +206,7 @@ pub fn run_twin_node(cfg: &ExperimentConfig, s: &TwinNodeSettings) -> Result<(),
         next_pose_s: 0.0,
         next_sample_s: 0.0,
     };
-    let result = run.run(&mut topics);
+    let result = run.run(&mut topics, &rn);
     let finished = run.recorder.take().map(|r| r.finish());
     run.report()?;
     rn.shutdown();
@@ -217,7 +217,7 @@ pub fn run_twin_node(cfg: &ExperimentConfig, s: &TwinNodeSettings) -> Result<(),
 }
 
 impl TwinRun<'_> {
-    fn run(&mut self, topics: &mut TwinTopics) -> Result<(), NodeError> {
+    fn run(&mut self, topics: &mut TwinTopics, rn: &mocomp_ros::Node) -> Result<(), NodeError> {
         let t0 = io::wall_s();
         let g = *self.twin.geometry();
         let mut scan = B5Scan::allocate(&g, true);
@@ -225,6 +225,10 @@ impl TwinRun<'_> {
         loop {
             let t = io::wall_s() - t0;
             if io::shutdown_requested() || t >= self.s.duration_s {
+                return Ok(());
+            }
+            if let Some(why) = rn.shutdown_requested() {
+                log::info!("{}: shut down over ROS ({why})", self.who);
                 return Ok(());
             }
             self.twin.advance_to(t);
@@ -397,7 +401,7 @@ impl TwinRun<'_> {
         } else {
             (sum_sq / errors.len() as f64).sqrt()
         };
-        eprintln!(
+        log::info!(
             "{}: {} B5-scans published, {} commands received, last {:+.4} mm/s; distance error while driven: max {max_abs:.1} um, RMS {rms:.1} um; problems {:?}",
             self.who, self.scans, self.received, self.last_cmd.vz_mm_per_s, self.problems.counts
         );

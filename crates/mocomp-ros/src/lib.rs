@@ -1,5 +1,5 @@
-//! A small ROS 1 client in plain Rust (std threads, no C++ ROS, no async
-//! runtime): the master and slave XML-RPC APIs, TCPROS publishers and
+//! A small ROS 1 client in plain Rust (std threads and the `log` facade; no
+//! C++ ROS, no async runtime): the master and slave XML-RPC APIs, TCPROS publishers and
 //! subscribers, and the handful of ROS 1 messages mocomp exchanges with the
 //! authors' OCT and robot nodes (`../shared/reference/authors-setup.md`).
 //!
@@ -11,14 +11,20 @@
 
 pub mod image;
 pub mod msg;
+pub mod names;
 pub mod node;
+pub mod publisher;
+pub mod stats;
 pub mod tcpros;
 pub mod testing;
 pub mod xmlrpc;
 
 pub use image::ImageError;
 pub use msg::RosMessage;
-pub use node::{Node, NodeOptions, Publisher, Subscriber};
+pub use names::{Names, RosArgs};
+pub use node::{default_host, Node, NodeOptions, Subscriber};
+pub use publisher::{EmergencyMessage, Publisher};
+pub use stats::NetStats;
 
 /// Everything that can go wrong talking ROS.
 #[derive(Debug, thiserror::Error)]

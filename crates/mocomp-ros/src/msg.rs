@@ -12,6 +12,10 @@ pub trait RosMessage: Sized + Send + 'static {
     const MD5: &'static str;
     /// Full definition, dependencies appended.
     const DEFINITION: &'static str;
+    /// Largest serialised message a subscriber accepts (a bigger TCPROS
+    /// frame closes the connection, counted): a cap on what a peer can make
+    /// us allocate. Images pass their own cap from the configured geometry.
+    const MAX_BYTES: usize = 64 << 10;
     /// Appends the serialised message to `out`.
     fn encode(&self, out: &mut Vec<u8>);
     /// Parses a serialised message.
@@ -62,6 +66,10 @@ impl<'a> Reader<'a> {
                 self.buf.len()
             ))),
         }
+    }
+    /// Bytes not read yet.
+    pub fn remaining(&self) -> usize {
+        self.buf.len() - self.pos
     }
     pub fn u8(&mut self) -> Result<u8, RosError> {
         Ok(self.take(1)?[0])
@@ -365,6 +373,7 @@ pub struct Image {
 
 impl RosMessage for Image {
     const TYPE: &'static str = "sensor_msgs/Image";
+    const MAX_BYTES: usize = crate::tcpros::MAX_FRAME_BYTES;
     const MD5: &'static str = "060021388200f6f0f447d0fcd9c64743";
     const DEFINITION: &'static str = concat!(
         "Header header\nuint32 height\nuint32 width\nstring encoding\nuint8 is_bigendian\nuint32 step\nuint8[] data\n",
@@ -430,6 +439,74 @@ impl RosMessage for RosString {
     }
 }
 
+/// `rosgraph_msgs/Log`: what a node says on `/rosout`.
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct Log {
+    pub header: Header,
+    /// 1 debug, 2 info, 4 warn, 8 error, 16 fatal.
+    pub level: u8,
+    pub name: String,
+    pub msg: String,
+    pub file: String,
+    pub function: String,
+    pub line: u32,
+    pub topics: Vec<String>,
+}
+
+impl Log {
+    pub const DEBUG: u8 = 1;
+    pub const INFO: u8 = 2;
+    pub const WARN: u8 = 4;
+    pub const ERROR: u8 = 8;
+    pub const FATAL: u8 = 16;
+}
+
+impl RosMessage for Log {
+    const TYPE: &'static str = "rosgraph_msgs/Log";
+    const MD5: &'static str = "acffd30cd6b6de30f120938c17c593fb";
+    const DEFINITION: &'static str = concat!(
+        "byte DEBUG=1\nbyte INFO=2\nbyte WARN=4\nbyte ERROR=8\nbyte FATAL=16\n",
+        "Header header\nbyte level\nstring name\nstring msg\nstring file\nstring function\nuint32 line\nstring[] topics\n",
+        "\n================================================================================\nMSG: std_msgs/Header\n",
+        header_def!()
+    );
+    fn encode(&self, out: &mut Vec<u8>) {
+        self.header.encode(out);
+        out.push(self.level);
+        for s in [&self.name, &self.msg, &self.file, &self.function] {
+            put_bytes(out, s.as_bytes());
+        }
+        put_u32(out, self.line);
+        put_u32(out, self.topics.len() as u32);
+        for t in &self.topics {
+            put_bytes(out, t.as_bytes());
+        }
+    }
+    fn decode(r: &mut Reader<'_>) -> Result<Self, RosError> {
+        let header = Header::decode(r)?;
+        let level = r.u8()?;
+        let (name, msg, file, function) = (r.string()?, r.string()?, r.string()?, r.string()?);
+        let line = r.u32()?;
+        let n = r.u32()? as usize;
+        // Each string takes at least its 4-byte length: no count can ask
+        // for more than the message holds.
+        let mut topics = Vec::with_capacity(n.min(r.remaining() / 4));
+        for _ in 0..n {
+            topics.push(r.string()?);
+        }
+        Ok(Log {
+            header,
+            level,
+            name,
+            msg,
+            file,
+            function,
+            line,
+            topics,
+        })
+    }
+}
+
 /// The separator between a definition and its dependencies (spelled out in
 /// the `concat!`s above, which cannot use a constant).
 pub const DEFINITION_SEPARATOR: &str =
@@ -477,6 +554,20 @@ mod tests {
         };
         assert_eq!(Vector3::from_bytes(&v.to_bytes()).unwrap(), v);
         assert!(Vector3::from_bytes(&[0u8; 25]).is_err());
+        let log = Log {
+            level: Log::WARN,
+            name: "/mocomp".into(),
+            msg: "pose stopped arriving".into(),
+            topics: vec!["/rosout".into(), "/x".into()],
+            line: 3,
+            ..Log::default()
+        };
+        let b = log.to_bytes();
+        assert_eq!(Log::from_bytes(&b).unwrap(), log);
+        // A topic count far beyond the bytes is an error, not an allocation.
+        let mut bad = b[..b.len() - 4 - 4 - 7 - 4 - 2].to_vec();
+        bad.extend_from_slice(&u32::MAX.to_le_bytes());
+        assert!(Log::from_bytes(&bad).is_err());
     }
 
     #[test]

@@ -1,16 +1,22 @@
 //! A ROS 1 node: registration with the master, the slave API (so the master
-//! and other nodes can reach us), TCPROS publishers and subscribers. Each
-//! connection runs on its own thread; subscribers hand raw messages to the
-//! caller through a bounded queue (oldest dropped and counted when full).
+//! and other nodes can reach us, and `rosnode info`, `ping` and `kill`
+//! work), the parameter server, TCPROS publishers ([`crate::publisher`])
+//! and subscribers. Each connection runs on its own thread; subscribers
+//! hand raw messages to the caller through a bounded queue (oldest dropped
+//! and counted when full). Every length a peer declares is checked against
+//! a cap before anything is allocated; bad input is counted in
+//! [`NetStats`] and logged, never fatal.
 
 use crate::msg::RosMessage;
-use crate::tcpros::{decode_header, encode_header, field, read_frame, write_frame};
+use crate::names::Names;
+use crate::publisher::{lock, PubShared};
+use crate::stats::{kind, NetStats};
+use crate::tcpros::{decode_header, encode_header, field, read_frame, FrameError};
 use crate::xmlrpc::{self, s, Value};
-use crate::RosError;
+use crate::{Publisher, RosError};
 use std::collections::{HashMap, HashSet, VecDeque};
-use std::io::Read;
 use std::marker::PhantomData;
-use std::net::{Shutdown, TcpListener, TcpStream};
+use std::net::{Shutdown, TcpListener, TcpStream, ToSocketAddrs};
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::{Arc, Condvar, Mutex};
 use std::time::Duration;
@@ -20,8 +26,8 @@ use std::time::Duration;
 pub struct NodeOptions {
     /// `ROS_MASTER_URI`, e.g. `http://localhost:11311/`.
     pub master_uri: String,
-    /// The node's name (a leading `/` is added if missing).
-    pub name: String,
+    /// The node's name, namespace and remappings.
+    pub names: Names,
     /// Host name or IP other nodes use to reach us (`ROS_IP`/`ROS_HOSTNAME`).
     pub host: String,
     /// Timeout of each XML-RPC call and connection attempt.
@@ -29,40 +35,49 @@ pub struct NodeOptions {
 }
 
 impl NodeOptions {
-    /// Options for a node named `name` talking to the master at `master_uri`,
-    /// reachable on loopback.
+    /// Options for a node named `name` (at the root, no remappings) talking
+    /// to the master at `master_uri`, reachable on loopback.
     pub fn new(master_uri: &str, name: &str) -> Self {
         NodeOptions {
             master_uri: master_uri.to_string(),
-            name: name.to_string(),
+            names: Names::plain(name),
             host: "127.0.0.1".into(),
             timeout: Duration::from_secs(2),
         }
     }
 }
 
-/// Resolves a topic name to a global one (`oct_b_scan` -> `/oct_b_scan`).
-pub fn resolve(name: &str) -> String {
-    if name.starts_with('/') {
-        name.to_string()
+/// The address other hosts reach this node at, as rospy chooses it:
+/// `__ip`/`__hostname`, `ROS_IP`, `ROS_HOSTNAME`, else the machine's host
+/// name (when it resolves), else loopback.
+pub fn default_host(arg: Option<&str>) -> String {
+    let env = |k: &str| std::env::var(k).ok().filter(|v| !v.is_empty());
+    if let Some(h) = arg
+        .map(str::to_string)
+        .or_else(|| env("ROS_IP"))
+        .or_else(|| env("ROS_HOSTNAME"))
+    {
+        return h;
+    }
+    let name = std::fs::read_to_string("/proc/sys/kernel/hostname")
+        .or_else(|_| std::fs::read_to_string("/etc/hostname"))
+        .map(|h| h.trim().to_string())
+        .unwrap_or_default();
+    if !name.is_empty()
+        && (name.as_str(), 0u16)
+            .to_socket_addrs()
+            .is_ok_and(|mut a| a.next().is_some())
+    {
+        name
     } else {
-        format!("/{name}")
+        "127.0.0.1".into()
     }
 }
 
-fn lock<T>(m: &Mutex<T>) -> std::sync::MutexGuard<'_, T> {
-    m.lock().unwrap_or_else(|p| p.into_inner())
-}
-
-struct PubShared {
-    topic: String,
-    ty: &'static str,
-    md5: &'static str,
-    definition: &'static str,
-    port: u16,
-    latch: bool,
-    conns: Mutex<Vec<TcpStream>>,
-    last: Mutex<Option<Vec<u8>>>,
+/// Resolves a topic name to a global one at the root (`oct_b_scan` ->
+/// `/oct_b_scan`); a node resolves with its own [`Names`].
+pub fn resolve(name: &str) -> String {
+    Names::plain("x").resolve(name)
 }
 
 struct SubShared {
@@ -71,6 +86,8 @@ struct SubShared {
     md5: &'static str,
     definition: &'static str,
     capacity: usize,
+    /// Largest frame accepted.
+    max_bytes: usize,
     queue: Mutex<VecDeque<Vec<u8>>>,
     ready: Condvar,
     dropped: AtomicU64,
@@ -83,21 +100,20 @@ struct Inner {
     caller_id: String,
     caller_api: String,
     stop: Arc<AtomicBool>,
+    /// Why the slave API was asked to shut the node down (`rosnode kill`,
+    /// or a new node of the same name).
+    kill: Mutex<Option<String>>,
     pubs: Mutex<HashMap<String, Arc<PubShared>>>,
     subs: Mutex<HashMap<String, Arc<SubShared>>>,
+    stats: Arc<NetStats>,
+    /// Connection ids for `getBusInfo`.
+    ids: Arc<AtomicU64>,
 }
 
 /// A ROS 1 node. Dropping it unregisters from the master and closes every
 /// connection.
 pub struct Node {
     inner: Arc<Inner>,
-}
-
-/// Publishes messages of type `T` on one topic.
-pub struct Publisher<T: RosMessage> {
-    shared: Arc<PubShared>,
-    buf: Vec<u8>,
-    _t: PhantomData<T>,
 }
 
 /// Receives messages of type `T` from one topic.
@@ -109,7 +125,7 @@ pub struct Subscriber<T: RosMessage> {
 impl Node {
     /// Starts the slave API and checks that the master answers.
     pub fn new(opts: NodeOptions) -> Result<Node, RosError> {
-        let name = resolve(&opts.name);
+        let name = opts.names.node().to_string();
         let listener = TcpListener::bind("0.0.0.0:0").map_err(|e| RosError::Io {
             peer: "slave API listener".into(),
             source: e,
@@ -126,8 +142,11 @@ impl Node {
             caller_id: name,
             opts,
             stop: Arc::new(AtomicBool::new(false)),
+            kill: Mutex::new(None),
             pubs: Mutex::new(HashMap::new()),
             subs: Mutex::new(HashMap::new()),
+            stats: Arc::new(NetStats::default()),
+            ids: Arc::new(AtomicU64::new(1)),
         });
         // The master must answer before anything else happens.
         let uri = inner.opts.master_uri.clone();
@@ -138,10 +157,10 @@ impl Node {
             Some(i) => slave_api(&i, m, p),
             None => Value::Array(vec![Value::Int(-1), s("node is shut down"), Value::Int(0)]),
         });
-        let stop = inner.stop.clone();
+        let (stop, stats) = (inner.stop.clone(), inner.stats.clone());
         std::thread::Builder::new()
             .name("ros-slave-api".into())
-            .spawn(move || xmlrpc::serve(listener, handler, stop))
+            .spawn(move || xmlrpc::serve(listener, handler, stop, stats))
             .map_err(|e| RosError::Io {
                 peer: "slave API thread".into(),
                 source: e,
@@ -154,6 +173,51 @@ impl Node {
         &self.inner.caller_id
     }
 
+    /// The node's slave API URI.
+    pub fn uri(&self) -> &str {
+        &self.inner.caller_api
+    }
+
+    /// `name` resolved as this node resolves it (namespace, `~`, remaps).
+    pub fn resolve(&self, name: &str) -> String {
+        self.inner.opts.names.resolve(name)
+    }
+
+    /// Bad input from the network so far.
+    pub fn stats(&self) -> &NetStats {
+        &self.inner.stats
+    }
+
+    /// Why the node was asked to shut down over its slave API, if it was
+    /// (`rosnode kill`, or another node taking its name).
+    pub fn shutdown_requested(&self) -> Option<String> {
+        lock(&self.inner.kill).clone()
+    }
+
+    /// A parameter (`name` resolved like a topic: `~x` is private); `None`
+    /// when it is not set.
+    pub fn get_param(&self, name: &str) -> Result<Option<Value>, RosError> {
+        let key = self.resolve(name);
+        let key = match key.trim_end_matches('/') {
+            "" => "/",
+            k => k,
+        };
+        let reply = xmlrpc::call(
+            &self.inner.opts.master_uri,
+            "getParam",
+            &[s(&self.inner.caller_id), s(key)],
+            self.inner.opts.timeout,
+        )?;
+        let code = reply
+            .as_array()
+            .and_then(|a| a.first())
+            .and_then(Value::as_int);
+        if code == Some(-1) {
+            return Ok(None);
+        }
+        reply.ros_result("getParam").map(Some)
+    }
+
     fn master(&self, method: &str, params: &[Value]) -> Result<Value, RosError> {
         xmlrpc::call(
             &self.inner.opts.master_uri,
@@ -164,35 +228,42 @@ impl Node {
         .ros_result(method)
     }
 
-    /// Advertises `topic`. With `latch`, late subscribers get the last message.
+    /// Advertises `topic` (resolved by the node's names). With `latch`,
+    /// late subscribers get the last message. Each subscriber gets a queue
+    /// of 16 messages.
     pub fn advertise<T: RosMessage>(
         &self,
         topic: &str,
         latch: bool,
     ) -> Result<Publisher<T>, RosError> {
-        let topic = resolve(topic);
+        self.advertise_queued(topic, latch, 16)
+    }
+
+    /// [`Self::advertise`] with `queue_len` messages per subscriber.
+    pub fn advertise_queued<T: RosMessage>(
+        &self,
+        topic: &str,
+        latch: bool,
+        queue_len: usize,
+    ) -> Result<Publisher<T>, RosError> {
+        let topic = self.resolve(topic);
         let io = |e| RosError::Io {
             peer: format!("publisher listener for {topic}"),
             source: e,
         };
         let listener = TcpListener::bind("0.0.0.0:0").map_err(io)?;
-        let port = listener.local_addr().map_err(io)?.port();
-        listener.set_nonblocking(true).map_err(io)?;
-        let shared = Arc::new(PubShared {
-            topic: topic.clone(),
-            ty: T::TYPE,
-            md5: T::MD5,
-            definition: T::DEFINITION,
-            port,
+        let p = crate::publisher::start::<T>(
+            listener,
+            topic.clone(),
             latch,
-            conns: Mutex::new(Vec::new()),
-            last: Mutex::new(None),
-        });
-        lock(&self.inner.pubs).insert(topic.clone(), shared.clone());
-        let sh = shared.clone();
-        let stop = self.inner.stop.clone();
-        let caller = self.inner.caller_id.clone();
-        std::thread::spawn(move || accept_subscribers(listener, sh, stop, caller));
+            queue_len,
+            self.inner.stop.clone(),
+            self.inner.caller_id.clone(),
+            self.inner.stats.clone(),
+            self.inner.ids.clone(),
+        )
+        .map_err(io)?;
+        lock(&self.inner.pubs).insert(topic.clone(), p.shared.clone());
         self.master(
             "registerPublisher",
             &[
@@ -202,26 +273,35 @@ impl Node {
                 s(&self.inner.caller_api),
             ],
         )?;
-        Ok(Publisher {
-            shared,
-            buf: Vec::new(),
-            _t: PhantomData,
-        })
+        Ok(p)
     }
 
     /// Subscribes to `topic`, keeping at most `capacity` unread messages.
+    /// Frames over the type's [`RosMessage::MAX_BYTES`] close the
+    /// connection (counted).
     pub fn subscribe<T: RosMessage>(
         &self,
         topic: &str,
         capacity: usize,
     ) -> Result<Subscriber<T>, RosError> {
-        let topic = resolve(topic);
+        self.subscribe_capped(topic, capacity, T::MAX_BYTES)
+    }
+
+    /// [`Self::subscribe`] accepting frames of at most `max_bytes`.
+    pub fn subscribe_capped<T: RosMessage>(
+        &self,
+        topic: &str,
+        capacity: usize,
+        max_bytes: usize,
+    ) -> Result<Subscriber<T>, RosError> {
+        let topic = self.resolve(topic);
         let shared = Arc::new(SubShared {
             topic: topic.clone(),
             ty: T::TYPE,
             md5: T::MD5,
             definition: T::DEFINITION,
             capacity: capacity.max(1),
+            max_bytes,
             queue: Mutex::new(VecDeque::new()),
             ready: Condvar::new(),
             dropped: AtomicU64::new(0),
@@ -257,7 +337,7 @@ impl Node {
         for (topic, p) in lock(&self.inner.pubs).drain() {
             let _ = xmlrpc::call(uri, "unregisterPublisher", &[s(id), s(&topic), s(api)], t);
             for c in lock(&p.conns).drain(..) {
-                let _ = c.shutdown(Shutdown::Both);
+                c.closed.store(true, Ordering::SeqCst);
             }
         }
         for (topic, sub) in lock(&self.inner.subs).drain() {
@@ -284,7 +364,12 @@ fn slave_api(inner: &Arc<Inner>, method: &str, p: &[Value]) -> Value {
     match method {
         "getPid" => ok(Value::Int(std::process::id() as i64)),
         "getMasterUri" => ok(s(&inner.opts.master_uri)),
-        "getBusInfo" | "getBusStats" => ok(Value::Array(vec![])),
+        "getBusInfo" => ok(bus_info(inner)),
+        "getBusStats" => ok(Value::Array(vec![
+            Value::Array(vec![]),
+            Value::Array(vec![]),
+            Value::Array(vec![]),
+        ])),
         "getSubscriptions" | "getPublications" => {
             let list: Vec<Value> = if method == "getSubscriptions" {
                 lock(&inner.subs)
@@ -322,7 +407,17 @@ fn slave_api(inner: &Arc<Inner>, method: &str, p: &[Value]) -> Value {
             }
             ok(Value::Int(0))
         }
-        "shutdown" => ok(Value::Int(0)),
+        "shutdown" => {
+            let why = p.get(1).and_then(Value::as_str).unwrap_or("").to_string();
+            let by = p.first().and_then(Value::as_str).unwrap_or("?");
+            log::warn!("asked to shut down by {by} over the slave API: {why}");
+            *lock(&inner.kill) = Some(if why.is_empty() {
+                format!("shutdown by {by}")
+            } else {
+                why
+            });
+            ok(Value::Int(0))
+        }
         "paramUpdate" => ok(Value::Int(0)),
         m => Value::Array(vec![
             Value::Int(-1),
@@ -330,6 +425,37 @@ fn slave_api(inner: &Arc<Inner>, method: &str, p: &[Value]) -> Value {
             Value::Int(0),
         ]),
     }
+}
+
+/// `getBusInfo`: one entry per connection, `[id, peer, direction,
+/// transport, topic, connected]`.
+fn bus_info(inner: &Inner) -> Value {
+    let mut out = Vec::new();
+    for p in lock(&inner.pubs).values() {
+        for c in lock(&p.conns).iter() {
+            out.push(Value::Array(vec![
+                Value::Int(c.id as i64),
+                s(&c.peer),
+                s("o"),
+                s("TCPROS"),
+                s(&p.topic),
+                Value::Bool(!c.closed.load(Ordering::SeqCst)),
+            ]));
+        }
+    }
+    for sub in lock(&inner.subs).values() {
+        for (i, u) in lock(&sub.connected).iter().enumerate() {
+            out.push(Value::Array(vec![
+                Value::Int(i as i64),
+                s(u),
+                s("i"),
+                s("TCPROS"),
+                s(&sub.topic),
+                Value::Bool(true),
+            ]));
+        }
+    }
+    Value::Array(out)
 }
 
 /// Connects to every publisher URI in `list` not connected yet.
@@ -343,7 +469,7 @@ fn connect_publishers(inner: &Arc<Inner>, sub: &Arc<SubShared>, list: &Value) {
         std::thread::spawn(move || {
             if let Err(e) = subscriber_connection(&inner, &sub, &uri) {
                 if !inner.stop.load(Ordering::Relaxed) {
-                    eprintln!("ros: {} from {uri}: {e}", sub.topic);
+                    log::warn!("{} from {uri}: {e}", sub.topic);
                 }
             }
             lock(&sub.connected).remove(&uri);
@@ -378,8 +504,21 @@ fn subscriber_connection(inner: &Inner, sub: &SubShared, uri: &str) -> Result<()
         peer: peer.clone(),
         source: e,
     };
-    let mut stream = TcpStream::connect(&peer).map_err(io)?;
+    let addr = peer
+        .to_socket_addrs()
+        .map_err(io)?
+        .next()
+        .ok_or_else(|| RosError::BadUri(peer.clone()))?;
+    let mut stream = TcpStream::connect_timeout(&addr, inner.opts.timeout).map_err(io)?;
     let _ = stream.set_nodelay(true);
+    // The handshake within the timeout; then messages come when they come
+    // (a latched or rare topic is silent for long).
+    stream
+        .set_read_timeout(Some(inner.opts.timeout))
+        .map_err(io)?;
+    stream
+        .set_write_timeout(Some(inner.opts.timeout))
+        .map_err(io)?;
     let hdr = encode_header(&[
         ("callerid", &inner.caller_id),
         ("topic", &sub.topic),
@@ -390,8 +529,22 @@ fn subscriber_connection(inner: &Inner, sub: &SubShared, uri: &str) -> Result<()
     ]);
     std::io::Write::write_all(&mut stream, &hdr).map_err(io)?;
     let mut buf = Vec::new();
-    read_frame(&mut stream, &mut buf).map_err(io)?;
-    let h = decode_header(&buf)?;
+    if let Err(e) = read_frame(&mut stream, &mut buf, crate::tcpros::MAX_HEADER_BYTES) {
+        inner
+            .stats
+            .bad(kind::TCPROS_HEADER, &format!("from {peer}: {e}"));
+        return Ok(());
+    }
+    let h = match decode_header(&buf) {
+        Ok(h) => h,
+        Err(e) => {
+            inner
+                .stats
+                .bad(kind::TCPROS_HEADER, &format!("from {peer}: {e}"));
+            return Ok(());
+        }
+    };
+    stream.set_read_timeout(None).map_err(io)?;
     if let Some(e) = field(&h, "error") {
         return Err(RosError::Header(format!("publisher refused: {e}")));
     }
@@ -409,10 +562,26 @@ fn subscriber_connection(inner: &Inner, sub: &SubShared, uri: &str) -> Result<()
     }
     loop {
         let mut msg = Vec::new();
-        match read_frame(&mut stream, &mut msg) {
+        match read_frame(&mut stream, &mut msg, sub.max_bytes) {
             Ok(()) => {}
-            Err(e) if e.kind() == std::io::ErrorKind::UnexpectedEof => return Ok(()),
-            Err(e) => return Err(io(e)),
+            Err(FrameError::Closed) => return Ok(()),
+            Err(e @ FrameError::Oversized { .. }) => {
+                inner.stats.bad(
+                    kind::TCPROS_OVERSIZED,
+                    &format!("{} from {peer}: {e}", sub.topic),
+                );
+                return Ok(());
+            }
+            Err(e @ FrameError::Truncated { .. }) => {
+                if !inner.stop.load(Ordering::Relaxed) {
+                    inner.stats.bad(
+                        kind::TCPROS_TRUNCATED,
+                        &format!("{} from {peer}: {e}", sub.topic),
+                    );
+                }
+                return Ok(());
+            }
+            Err(FrameError::Io(e)) => return Err(io(e)),
         }
         let mut q = lock(&sub.queue);
         if q.len() >= sub.capacity {
@@ -421,87 +590,6 @@ fn subscriber_connection(inner: &Inner, sub: &SubShared, uri: &str) -> Result<()
         }
         q.push_back(msg);
         sub.ready.notify_one();
-    }
-}
-
-fn accept_subscribers(
-    listener: TcpListener,
-    sh: Arc<PubShared>,
-    stop: Arc<AtomicBool>,
-    caller: String,
-) {
-    while !stop.load(Ordering::Relaxed) {
-        match listener.accept() {
-            Ok((stream, _)) => {
-                let (sh, caller) = (sh.clone(), caller.clone());
-                std::thread::spawn(move || {
-                    let _ = handshake(stream, &sh, &caller);
-                });
-            }
-            Err(_) => std::thread::sleep(Duration::from_millis(5)),
-        }
-    }
-}
-
-fn handshake(mut stream: TcpStream, sh: &PubShared, caller: &str) -> std::io::Result<()> {
-    stream.set_nonblocking(false)?;
-    stream.set_read_timeout(Some(Duration::from_secs(2)))?;
-    let mut len = [0u8; 4];
-    stream.read_exact(&mut len)?;
-    let n = u32::from_le_bytes(len) as usize;
-    if n > 1 << 20 {
-        return Ok(());
-    }
-    let mut body = vec![0u8; n];
-    stream.read_exact(&mut body)?;
-    let Ok(h) = decode_header(&body) else {
-        return Ok(());
-    };
-    let md5 = field(&h, "md5sum").unwrap_or("");
-    if md5 != sh.md5 && md5 != "*" {
-        let e = format!("topic {} is {} ({}), not {md5}", sh.topic, sh.ty, sh.md5);
-        let hdr = encode_header(&[("error", &e)]);
-        std::io::Write::write_all(&mut stream, &hdr)?;
-        return Ok(());
-    }
-    let hdr = encode_header(&[
-        ("callerid", caller),
-        ("topic", &sh.topic),
-        ("md5sum", sh.md5),
-        ("type", sh.ty),
-        ("message_definition", sh.definition),
-        ("latching", if sh.latch { "1" } else { "0" }),
-    ]);
-    std::io::Write::write_all(&mut stream, &hdr)?;
-    stream.set_write_timeout(Some(Duration::from_secs(1)))?;
-    let _ = stream.set_nodelay(true);
-    let mut conns = lock(&sh.conns);
-    if let Some(last) = lock(&sh.last).as_ref() {
-        write_frame(&mut stream, last)?;
-    }
-    conns.push(stream);
-    Ok(())
-}
-
-impl<T: RosMessage> Publisher<T> {
-    /// Sends `msg` to every connected subscriber (a subscriber whose socket
-    /// fails or stalls for 1 s is dropped).
-    pub fn publish(&mut self, msg: &T) {
-        self.buf.clear();
-        msg.encode(&mut self.buf);
-        let mut conns = lock(&self.shared.conns);
-        let buf = &self.buf;
-        conns.retain_mut(|c| write_frame(c, buf).is_ok());
-        if self.shared.latch {
-            *lock(&self.shared.last) = Some(self.buf.clone());
-        }
-    }
-    /// Number of connected subscribers.
-    pub fn subscribers(&self) -> usize {
-        lock(&self.shared.conns).len()
-    }
-    pub fn topic(&self) -> &str {
-        &self.shared.topic
     }
 }
 

@@ -50,19 +50,49 @@ pub fn field<'a>(h: &'a [(String, String)], key: &str) -> Option<&'a str> {
     h.iter().find(|(k, _)| k == key).map(|(_, v)| v.as_str())
 }
 
-/// Reads one length-prefixed frame into `buf` (resized to fit).
-pub fn read_frame(r: &mut impl Read, buf: &mut Vec<u8>) -> std::io::Result<()> {
+/// Largest connection header we accept.
+pub const MAX_HEADER_BYTES: usize = 1 << 20;
+
+/// Why a frame was not read.
+#[derive(Debug, thiserror::Error)]
+pub enum FrameError {
+    /// The peer closed the connection between frames.
+    #[error("connection closed")]
+    Closed,
+    /// The peer closed (or the socket failed) part-way through a frame.
+    #[error("frame of {declared} bytes cut short: {source}")]
+    Truncated {
+        declared: usize,
+        #[source]
+        source: std::io::Error,
+    },
+    /// The declared length is over the cap: nothing is allocated, and the
+    /// stream cannot be resynchronised.
+    #[error("frame of {declared} bytes over the cap of {max}")]
+    Oversized { declared: usize, max: usize },
+    #[error("{0}")]
+    Io(#[source] std::io::Error),
+}
+
+/// Reads one length-prefixed frame of at most `max` bytes into `buf`
+/// (resized to fit; its capacity is reused).
+pub fn read_frame(r: &mut impl Read, buf: &mut Vec<u8>, max: usize) -> Result<(), FrameError> {
     let mut len = [0u8; 4];
-    r.read_exact(&mut len)?;
+    if let Err(e) = r.read_exact(&mut len) {
+        return Err(match e.kind() {
+            std::io::ErrorKind::UnexpectedEof => FrameError::Closed,
+            _ => FrameError::Io(e),
+        });
+    }
     let n = u32::from_le_bytes(len) as usize;
-    if n > MAX_FRAME_BYTES {
-        return Err(std::io::Error::new(
-            std::io::ErrorKind::InvalidData,
-            format!("frame of {n} bytes exceeds {MAX_FRAME_BYTES}"),
-        ));
+    if n > max {
+        return Err(FrameError::Oversized { declared: n, max });
     }
     buf.resize(n, 0);
-    r.read_exact(buf)
+    r.read_exact(buf).map_err(|source| FrameError::Truncated {
+        declared: n,
+        source,
+    })
 }
 
 /// Writes one length-prefixed frame.
@@ -87,6 +117,24 @@ mod tests {
         assert!(decode_header(&[1, 0, 0, 0, b'x']).is_err());
         let mut big = Vec::new();
         big.extend_from_slice(&(u32::MAX).to_le_bytes());
-        assert!(read_frame(&mut big.as_slice(), &mut Vec::new()).is_err());
+        assert!(matches!(
+            read_frame(&mut big.as_slice(), &mut Vec::new(), MAX_FRAME_BYTES),
+            Err(FrameError::Oversized { .. })
+        ));
+        let mut cut = 10u32.to_le_bytes().to_vec();
+        cut.extend_from_slice(b"abc");
+        assert!(matches!(
+            read_frame(&mut cut.as_slice(), &mut Vec::new(), 100),
+            Err(FrameError::Truncated { declared: 10, .. })
+        ));
+        assert!(matches!(
+            read_frame(&mut [].as_slice(), &mut Vec::new(), 100),
+            Err(FrameError::Closed)
+        ));
+        let mut ok = 3u32.to_le_bytes().to_vec();
+        ok.extend_from_slice(b"abc");
+        let mut buf = Vec::new();
+        read_frame(&mut ok.as_slice(), &mut buf, 3).unwrap();
+        assert_eq!(buf, b"abc");
     }
 }

@@ -2,10 +2,11 @@
 //! booleans, doubles, strings, arrays (structs are parsed and kept as
 //! key/value lists), over HTTP/1.x with `Content-Length`.
 
+use crate::stats::{kind, NetStats};
 use crate::RosError;
 use std::io::{BufRead, BufReader, Read, Write};
 use std::net::{TcpListener, TcpStream, ToSocketAddrs};
-use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 use std::sync::Arc;
 use std::time::Duration;
 
@@ -165,7 +166,12 @@ pub fn encode_response(v: &Value) -> String {
 struct Xml<'a> {
     s: &'a str,
     pos: usize,
+    /// Nesting of arrays and structs so far.
+    depth: usize,
 }
+
+/// Deepest nesting of arrays and structs we parse (ROS uses 3 or 4).
+pub const MAX_XML_DEPTH: usize = 32;
 
 impl<'a> Xml<'a> {
     fn skip_ws(&mut self) {
@@ -258,6 +264,12 @@ impl<'a> Xml<'a> {
         self.pos = save;
         let (tag, _, empty, len) = self.peek_tag().ok_or("expected a typed value")?;
         self.pos += len;
+        if matches!(tag, "array" | "struct") {
+            self.depth += 1;
+            if self.depth > MAX_XML_DEPTH {
+                return Err(format!("nested deeper than {MAX_XML_DEPTH}"));
+            }
+        }
         let v = if empty {
             match tag {
                 "string" => Value::Str(String::new()),
@@ -313,6 +325,9 @@ impl<'a> Xml<'a> {
         if !empty {
             self.close(tag)?;
         }
+        if matches!(tag, "array" | "struct") {
+            self.depth -= 1;
+        }
         self.close("value")?;
         Ok(v)
     }
@@ -336,7 +351,11 @@ impl<'a> Xml<'a> {
 
 /// Parses a method call into its name and parameters.
 pub fn parse_call(body: &str) -> Result<(String, Vec<Value>), String> {
-    let mut x = Xml { s: body, pos: 0 };
+    let mut x = Xml {
+        s: body,
+        pos: 0,
+        depth: 0,
+    };
     x.open("methodCall")?;
     x.open("methodName")?;
     let name = unescape(x.text().trim());
@@ -350,7 +369,11 @@ pub fn parse_call(body: &str) -> Result<(String, Vec<Value>), String> {
 
 /// Parses a method response: its single value, or the fault's text.
 pub fn parse_response(body: &str) -> Result<Result<Value, String>, String> {
-    let mut x = Xml { s: body, pos: 0 };
+    let mut x = Xml {
+        s: body,
+        pos: 0,
+        depth: 0,
+    };
     x.open("methodResponse")?;
     match x.peek_tag() {
         Some(("fault", false, _, _)) => {
@@ -381,24 +404,121 @@ pub fn host_port(uri: &str) -> Result<String, RosError> {
     Ok(hp.to_string())
 }
 
-/// Reads one HTTP message (headers + `Content-Length` body); returns the
-/// first line and the body.
-fn read_http(stream: &mut BufReader<TcpStream>) -> std::io::Result<(String, String)> {
-    let mut first = String::new();
-    stream.read_line(&mut first)?;
-    let mut len: Option<usize> = None;
-    loop {
-        let mut line = String::new();
-        if stream.read_line(&mut line)? == 0 {
-            break;
+/// Caps on what one HTTP message may make us read.
+#[derive(Debug, Clone, Copy)]
+pub struct HttpLimits {
+    /// Longest header line (bytes).
+    pub max_line: usize,
+    /// Most header lines.
+    pub max_headers: usize,
+    /// Largest body (bytes).
+    pub max_body: usize,
+}
+
+impl HttpLimits {
+    /// What the slave API accepts: ROS calls are a few kB.
+    pub const SERVER: HttpLimits = HttpLimits {
+        max_line: 8 << 10,
+        max_headers: 64,
+        max_body: 1 << 20,
+    };
+    /// What we accept from a master: `getSystemState` of a large system.
+    pub const CLIENT: HttpLimits = HttpLimits {
+        max_line: 8 << 10,
+        max_headers: 64,
+        max_body: 16 << 20,
+    };
+}
+
+/// Why an HTTP message was not read.
+#[derive(Debug)]
+pub enum HttpError {
+    Io(std::io::Error),
+    /// Over a cap (what, how much).
+    Oversized(String),
+    Malformed(String),
+}
+
+impl std::fmt::Display for HttpError {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            HttpError::Io(e) => write!(f, "{e}"),
+            HttpError::Oversized(w) | HttpError::Malformed(w) => f.write_str(w),
         }
-        let l = line.trim_end();
+    }
+}
+
+impl From<HttpError> for std::io::Error {
+    fn from(e: HttpError) -> Self {
+        match e {
+            HttpError::Io(e) => e,
+            e => std::io::Error::new(std::io::ErrorKind::InvalidData, e.to_string()),
+        }
+    }
+}
+
+/// One line of at most `max` bytes (its end included).
+fn read_line_capped(
+    r: &mut impl BufRead,
+    max: usize,
+    out: &mut Vec<u8>,
+) -> Result<usize, HttpError> {
+    out.clear();
+    let n = r
+        .by_ref()
+        .take(max as u64 + 1)
+        .read_until(b'\n', out)
+        .map_err(HttpError::Io)?;
+    if n > max {
+        return Err(HttpError::Oversized(format!(
+            "header line over {max} bytes"
+        )));
+    }
+    Ok(n)
+}
+
+/// Reads one HTTP message (headers + `Content-Length` body) within
+/// `limits`; returns the first line and the body. Nothing a peer declares
+/// is allocated before it is checked against the caps.
+pub fn read_http(r: &mut impl BufRead, limits: HttpLimits) -> Result<(String, String), HttpError> {
+    let mut line = Vec::new();
+    if read_line_capped(r, limits.max_line, &mut line)? == 0 {
+        return Err(HttpError::Malformed(
+            "connection closed before a request".into(),
+        ));
+    }
+    let first = String::from_utf8_lossy(&line).into_owned();
+    let mut len: Option<usize> = None;
+    let mut headers = 0usize;
+    loop {
+        if read_line_capped(r, limits.max_line, &mut line)? == 0 {
+            return Err(HttpError::Malformed("headers cut short".into()));
+        }
+        let l = String::from_utf8_lossy(&line);
+        let l = l.trim_end();
         if l.is_empty() {
             break;
         }
+        headers += 1;
+        if headers > limits.max_headers {
+            return Err(HttpError::Oversized(format!(
+                "more than {} header lines",
+                limits.max_headers
+            )));
+        }
         if let Some((k, v)) = l.split_once(':') {
             if k.trim().eq_ignore_ascii_case("content-length") {
-                len = v.trim().parse().ok();
+                let n: u64 = v
+                    .trim()
+                    .parse()
+                    .map_err(|_| HttpError::Malformed(format!("Content-Length `{}`", v.trim())))?;
+                if n > limits.max_body as u64 {
+                    return Err(HttpError::Oversized(format!(
+                        "Content-Length {n} over {} bytes",
+                        limits.max_body
+                    )));
+                }
+                len = Some(n as usize);
             }
         }
     }
@@ -406,10 +526,18 @@ fn read_http(stream: &mut BufReader<TcpStream>) -> std::io::Result<(String, Stri
     match len {
         Some(n) => {
             body.resize(n, 0);
-            stream.read_exact(&mut body)?;
+            r.read_exact(&mut body).map_err(HttpError::Io)?;
         }
         None => {
-            stream.read_to_end(&mut body)?;
+            r.take(limits.max_body as u64 + 1)
+                .read_to_end(&mut body)
+                .map_err(HttpError::Io)?;
+            if body.len() > limits.max_body {
+                return Err(HttpError::Oversized(format!(
+                    "body over {} bytes",
+                    limits.max_body
+                )));
+            }
         }
     }
     Ok((first, String::from_utf8_lossy(&body).into_owned()))
@@ -445,7 +573,8 @@ pub fn call(
     );
     let mut w = stream.try_clone().map_err(io)?;
     w.write_all(req.as_bytes()).map_err(io)?;
-    let (status, body) = read_http(&mut BufReader::new(stream)).map_err(io)?;
+    let (status, body) =
+        read_http(&mut BufReader::new(stream), HttpLimits::CLIENT).map_err(|e| io(e.into()))?;
     if !status.contains(" 200") {
         return Err(RosError::XmlRpc {
             peer: uri.into(),
@@ -468,47 +597,93 @@ pub fn call(
 /// A handler of incoming calls: method name and parameters to a value.
 pub type Handler = dyn Fn(&str, &[Value]) -> Value + Send + Sync;
 
+/// Most XML-RPC connections served at once; more are closed at once
+/// (counted): a flood of connections cannot exhaust threads.
+pub const MAX_CONNECTIONS: usize = 32;
+
 /// Serves XML-RPC calls on `listener` until `stop` is set (one thread per
-/// connection; connections are closed after one call).
-pub fn serve(listener: TcpListener, handler: Arc<Handler>, stop: Arc<AtomicBool>) {
+/// connection, at most [`MAX_CONNECTIONS`] at once; connections are closed
+/// after one call; 5 s to send a request, 5 s to take the reply). Bad
+/// requests are answered where possible, counted in `stats`, never fatal.
+pub fn serve(
+    listener: TcpListener,
+    handler: Arc<Handler>,
+    stop: Arc<AtomicBool>,
+    stats: Arc<NetStats>,
+) {
     // Non-blocking accept so that `stop` is seen.
     if listener.set_nonblocking(true).is_err() {
         return;
     }
+    let active = Arc::new(AtomicUsize::new(0));
     while !stop.load(Ordering::Relaxed) {
         match listener.accept() {
-            Ok((stream, _)) => {
-                let h = handler.clone();
-                std::thread::spawn(move || {
-                    let _ = stream.set_nonblocking(false);
-                    let _ = stream.set_read_timeout(Some(Duration::from_secs(5)));
-                    let Ok(w) = stream.try_clone() else { return };
-                    let mut r = BufReader::new(stream);
-                    if let Ok((_, body)) = read_http(&mut r) {
-                        let reply = match parse_call(&body) {
-                            Ok((m, p)) => h(&m, &p),
-                            Err(e) => Value::Array(vec![
-                                Value::Int(-1),
-                                Value::Str(format!("malformed call: {e}")),
-                                Value::Int(0),
-                            ]),
-                        };
-                        let body = encode_response(&reply);
-                        let resp = format!(
-                            "HTTP/1.1 200 OK\r\nContent-Type: text/xml\r\nConnection: close\r\nContent-Length: {}\r\n\r\n{body}",
-                            body.len()
-                        );
-                        let mut w = w;
-                        let _ = w.write_all(resp.as_bytes());
-                    }
-                });
-            }
-            Err(e) if e.kind() == std::io::ErrorKind::WouldBlock => {
-                std::thread::sleep(Duration::from_millis(5));
+            Ok((stream, peer)) => {
+                if active.fetch_add(1, Ordering::SeqCst) >= MAX_CONNECTIONS {
+                    active.fetch_sub(1, Ordering::SeqCst);
+                    stats.bad(kind::XMLRPC_BUSY, &peer);
+                    continue;
+                }
+                let (h, st, act) = (handler.clone(), stats.clone(), active.clone());
+                let spawned =
+                    std::thread::Builder::new()
+                        .name("ros-xmlrpc".into())
+                        .spawn(move || {
+                            serve_one(stream, &*h, &st, &peer.to_string());
+                            act.fetch_sub(1, Ordering::SeqCst);
+                        });
+                if spawned.is_err() {
+                    active.fetch_sub(1, Ordering::SeqCst);
+                    stats.bad(kind::XMLRPC_BUSY, &"no thread for the connection");
+                }
             }
             Err(_) => std::thread::sleep(Duration::from_millis(5)),
         }
     }
+}
+
+fn serve_one(stream: TcpStream, h: &Handler, stats: &NetStats, peer: &str) {
+    let _ = stream.set_nonblocking(false);
+    let _ = stream.set_read_timeout(Some(Duration::from_secs(5)));
+    let _ = stream.set_write_timeout(Some(Duration::from_secs(5)));
+    let Ok(mut w) = stream.try_clone() else {
+        return;
+    };
+    let mut r = BufReader::new(stream);
+    let reply = match read_http(&mut r, HttpLimits::SERVER) {
+        Ok((_, body)) => match parse_call(&body) {
+            Ok((m, p)) => h(&m, &p),
+            Err(e) => {
+                stats.bad(kind::XMLRPC_MALFORMED, &format!("from {peer}: {e}"));
+                fault(&format!("malformed call: {e}"))
+            }
+        },
+        Err(HttpError::Oversized(what)) => {
+            stats.bad(kind::HTTP_OVERSIZED, &format!("from {peer}: {what}"));
+            let _ = w.write_all(
+                b"HTTP/1.1 413 Payload Too Large\r\nConnection: close\r\nContent-Length: 0\r\n\r\n",
+            );
+            return;
+        }
+        Err(e) => {
+            stats.bad(kind::HTTP_MALFORMED, &format!("from {peer}: {e}"));
+            return;
+        }
+    };
+    let body = encode_response(&reply);
+    let resp = format!(
+        "HTTP/1.1 200 OK\r\nContent-Type: text/xml\r\nConnection: close\r\nContent-Length: {}\r\n\r\n{body}",
+        body.len()
+    );
+    let _ = w.write_all(resp.as_bytes());
+}
+
+fn fault(msg: &str) -> Value {
+    Value::Array(vec![
+        Value::Int(-1),
+        Value::Str(msg.to_string()),
+        Value::Int(0),
+    ])
 }
 
 #[cfg(test)]
