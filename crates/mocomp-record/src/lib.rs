@@ -17,12 +17,28 @@
 //! - `/mocomp/truth` (JSON): the twin's ground truth, when a twin ran.
 //!
 //! The configuration that ran is a metadata record (`mocomp`). Schemas are
-//! ROS 1 message definitions (`ros1msg`) or a JSON schema, so Foxglove and
-//! the `mcap` CLI decode every channel.
+//! ROS 1 message definitions (`ros1msg`) or a JSON schema listing the fields
+//! ([`schema`]), so Foxglove and the `mcap` CLI decode every channel by name.
 //!
-//! Crash safety: the chunk is closed and flushed to the OS after every
-//! B5-scan, so a killed process loses at most the scan in flight; [`open`]
-//! reads a cut file up to its last complete chunk and says so.
+//! Times: every message's `log_time` and `publish_time` (and the ROS header
+//! stamps) are nanoseconds of the run's own clock plus a time origin
+//! ([`RecordOptions::time_origin_ns`], also in the metadata as
+//! `time_origin_ns`). A twin run records simulated time from 0 (origin 0: the
+//! timeline starts at 1970-01-01 in viewers that show dates, and plots start
+//! at 0 s). A live node's clock is seconds since it started; passing the ROS
+//! time of that start as origin makes its messages carry ROS time (with
+//! [`Recorder::create`], origin 0, they carry time since the node started).
+//! The `t_s`-style fields inside the JSON messages stay in the run's clock
+//! without the origin (what replay reads).
+//!
+//! Storage: chunks are zstd-compressed (level 1 by default,
+//! [`RecordOptions`]); B-scans stay raw mono8 inside them, lossless, because
+//! replay segments them again. Crash safety: the chunk is closed,
+//! compressed and flushed to the OS after every B5-scan, so a killed process
+//! loses at most the scan in flight; [`open`] reads a cut file up to its last
+//! complete chunk and says so.
+
+pub mod schema;
 
 use mcap::records::{MessageHeader, Metadata, Record};
 use mcap::WriteOptions;
@@ -92,7 +108,37 @@ struct MeasurementRecord {
     predicted_retina_um: Option<f64>,
 }
 
-const JSON_SCHEMA: &[u8] = br#"{"type":"object"}"#;
+/// How chunks are compressed.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Compression {
+    None,
+    /// zstd at this level (1 fastest; 3 zstd's default; up to 19).
+    Zstd {
+        level: u32,
+    },
+}
+
+/// How a recording is written.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct RecordOptions {
+    pub compression: Compression,
+    /// zstd worker threads (0: compress on the calling thread).
+    pub threads: u32,
+    /// Added to every message time (ns): 0 for a twin (simulated time from
+    /// 0), the ROS time of the run's start for a live node.
+    pub time_origin_ns: u64,
+}
+
+impl Default for RecordOptions {
+    /// zstd level 1 on the calling thread, time origin 0.
+    fn default() -> Self {
+        RecordOptions {
+            compression: Compression::Zstd { level: 1 },
+            threads: 0,
+            time_origin_ns: 0,
+        }
+    }
+}
 
 struct Channels {
     image: u16,
@@ -113,7 +159,12 @@ pub struct Recorder {
     seq: u32,
     buf: Vec<u8>,
     row_major: Vec<u8>,
-    /// Time origin added to twin times (ns), 0 for the twin.
+    /// Added to every message time (ns).
+    origin_ns: u64,
+    /// A trial start waiting for the next message's time (its own event has
+    /// no time; a node's clock does not start at 0).
+    pending_trial: Option<Vec<u8>>,
+    last_ns: u64,
     messages: u64,
 }
 
@@ -121,16 +172,39 @@ fn t_ns(t_s: f64) -> u64 {
     Time::from_s(t_s).as_ns()
 }
 
+fn ros_time(ns: u64) -> Time {
+    Time {
+        sec: (ns / 1_000_000_000) as u32,
+        nsec: (ns % 1_000_000_000) as u32,
+    }
+}
+
 impl Recorder {
-    /// Creates `path` (replacing it) and writes the run's metadata.
+    /// Creates `path` (replacing it) with the default [`RecordOptions`] and
+    /// writes the run's metadata.
     pub fn create(path: &Path, info: &RunInfo) -> Result<Recorder, RecordError> {
+        Self::create_with(path, info, &RecordOptions::default())
+    }
+
+    /// Creates `path` (replacing it) and writes the run's metadata.
+    pub fn create_with(
+        path: &Path,
+        info: &RunInfo,
+        opts: &RecordOptions,
+    ) -> Result<Recorder, RecordError> {
         let err = |e: &dyn std::fmt::Display| RecordError::Write {
             path: path.to_path_buf(),
             what: e.to_string(),
         };
         let file = File::create(path).map_err(|e| err(&e))?;
+        let (compression, level) = match opts.compression {
+            Compression::None => (None, 0),
+            Compression::Zstd { level } => (Some(mcap::Compression::Zstd), level.max(1)),
+        };
         let mut w = WriteOptions::new()
-            .compression(None)
+            .compression(compression)
+            .compression_level(level)
+            .compression_threads(opts.threads)
             .profile("ros1")
             .library(concat!("mocomp ", env!("CARGO_PKG_VERSION")))
             // Chunks are cut after every B5-scan (see `scan`), not by size.
@@ -140,6 +214,10 @@ impl Recorder {
         let mut md = BTreeMap::new();
         md.insert("source".to_string(), info.source.clone());
         md.insert("config_toml".to_string(), info.config_toml.clone());
+        md.insert(
+            "time_origin_ns".to_string(),
+            opts.time_origin_ns.to_string(),
+        );
         w.write_metadata(&Metadata {
             name: "mocomp".into(),
             metadata: md,
@@ -154,7 +232,8 @@ impl Recorder {
             ros(&mut w, PoseStamped::TYPE, PoseStamped::DEFINITION).map_err(|e| err(&e))?;
         let none = BTreeMap::new();
         let json = |w: &mut mcap::Writer<_>, name: &str, topic: &str| {
-            let s = w.add_schema(name, "jsonschema", JSON_SCHEMA)?;
+            let def = schema::for_topic(topic).unwrap_or(r#"{"type":"object"}"#);
+            let s = w.add_schema(name, "jsonschema", def.as_bytes())?;
             w.add_channel(s, topic, "json", &none)
         };
         let ch = Channels {
@@ -182,6 +261,9 @@ impl Recorder {
             seq: 0,
             buf: Vec::new(),
             row_major: Vec::new(),
+            origin_ns: opts.time_origin_ns,
+            pending_trial: None,
+            last_ns: opts.time_origin_ns,
             messages: 0,
         })
     }
@@ -193,13 +275,27 @@ impl Recorder {
         }
     }
 
+    /// A run-clock time as recorded (ns, with the origin).
+    fn stamp_ns(&self, t_s: f64) -> u64 {
+        self.origin_ns.saturating_add(t_ns(t_s))
+    }
+
     fn write(&mut self, channel: u16, t_s: f64, data: &[u8]) -> Result<(), RecordError> {
+        let ns = self.stamp_ns(t_s);
+        if let Some(p) = self.pending_trial.take() {
+            self.write_at(self.ch.lp, ns, &p)?;
+        }
+        self.write_at(channel, ns, data)
+    }
+
+    fn write_at(&mut self, channel: u16, ns: u64, data: &[u8]) -> Result<(), RecordError> {
         self.seq = self.seq.wrapping_add(1);
+        self.last_ns = ns;
         let h = MessageHeader {
             channel_id: channel,
             sequence: self.seq,
-            log_time: t_ns(t_s),
-            publish_time: t_ns(t_s),
+            log_time: ns,
+            publish_time: ns,
         };
         let r = match self.w.as_mut() {
             Some(w) => w
@@ -228,7 +324,7 @@ impl Recorder {
         for (b, img) in scan.bscans.iter().enumerate() {
             let t = scan.t_bscan_s.get(b).copied().unwrap_or(scan.t_start_s);
             img.to_row_major(&mut self.row_major);
-            let msg = Image::mono8(
+            let mut msg = Image::mono8(
                 (scan.seq * scan.bscans.len() as u64 + b as u64) as u32,
                 t,
                 "oct",
@@ -236,6 +332,7 @@ impl Recorder {
                 img.rows(),
                 std::mem::take(&mut self.row_major),
             );
+            msg.header.stamp = ros_time(self.stamp_ns(t));
             self.buf.clear();
             msg.encode(&mut self.buf);
             self.row_major = msg.data;
@@ -324,7 +421,7 @@ impl Recorder {
         let p = PoseStamped {
             header: Header {
                 seq: 0,
-                stamp: Time::from_s(r.t_s),
+                stamp: ros_time(self.stamp_ns(r.t_s)),
                 frame_id: "oct".into(),
             },
             position: Vector3 {
@@ -348,7 +445,9 @@ impl Recorder {
         self.write(self.ch.command, t_s, &data)
     }
 
-    /// Records the start of a trial.
+    /// Records the start of a trial. The event has no time of its own: it is
+    /// written, in order, with the time of the next message (so a timeline
+    /// does not reach back to the clock's zero).
     pub fn record_trial(&mut self, t: &TrialStart) -> Result<(), RecordError> {
         #[derive(Serialize)]
         struct Wrapped<'a> {
@@ -356,14 +455,16 @@ impl Recorder {
             #[serde(flatten)]
             t: &'a TrialStart,
         }
-        self.write_json(
-            self.ch.lp,
-            0.0,
-            &Wrapped {
-                event: "trial_start",
-                t,
-            },
-        )
+        if let Some(p) = self.pending_trial.take() {
+            self.write_at(self.ch.lp, self.last_ns, &p)?;
+        }
+        let data = serde_json::to_vec(&Wrapped {
+            event: "trial_start",
+            t,
+        })
+        .map_err(|e| self.err(&e))?;
+        self.pending_trial = Some(data);
+        Ok(())
     }
 
     /// Records a ground-truth sample of the twin.
@@ -378,6 +479,9 @@ impl Recorder {
 
     /// Writes the summary and footer: the file is complete.
     pub fn finish(mut self) -> Result<u64, RecordError> {
+        if let Some(p) = self.pending_trial.take() {
+            self.write_at(self.ch.lp, self.last_ns, &p)?;
+        }
         let r = match self.w.as_mut() {
             Some(w) => w.finish().map(|_| ()).map_err(|e| e.to_string()),
             None => Ok(()),
