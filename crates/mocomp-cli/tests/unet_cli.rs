@@ -273,3 +273,64 @@ fn the_shipped_model_meets_its_targets() {
     assert!(f("tip_rows", "median") <= 3.0, "{so}");
     assert_eq!(e["tip_missing"], 0, "{so}");
 }
+
+/// The binary finds its model wherever it is copied: the copy built into it
+/// (`MOCOMP_MODEL=builtin`, what an installed binary falls back to), then
+/// a model placed next to it; a wrong `MOCOMP_MODEL_DIR` is an error naming
+/// where it looked.
+#[test]
+fn a_copied_binary_runs_the_unet_from_anywhere() {
+    let d = tmp("unet-anywhere");
+    let bin = d.join("bin");
+    std::fs::create_dir_all(&bin).unwrap();
+    let exe = bin.join("mocomp");
+    std::fs::copy(env!("CARGO_BIN_EXE_mocomp"), &exe).unwrap();
+    let run = |vars: &[(&str, &str)]| {
+        let mut c = std::process::Command::new(&exe);
+        c.current_dir(&d)
+            .env_remove("MOCOMP_MODEL")
+            .env_remove("MOCOMP_MODEL_DIR")
+            .args([
+                "run",
+                "paper-fig4a",
+                "--segmenter",
+                "unet",
+                "--duration",
+                "1",
+                "--quiet",
+                "--out",
+                "out",
+            ]);
+        for (k, v) in vars {
+            c.env(k, v);
+        }
+        c.output().unwrap()
+    };
+    let o = run(&[("MOCOMP_MODEL", "builtin")]);
+    let so = ok(&o);
+    assert!(so.contains("segmenter unet"), "{so}");
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        err.contains("UNet model: the unet-table1.safetensors built into mocomp"),
+        "{err}"
+    );
+    assert!(d.join("out/metrics.json").is_file());
+    // A model next to the binary is found before the source tree's.
+    let models = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../models");
+    for f in ["unet-table1.safetensors", "unet-table1.json"] {
+        std::fs::copy(models.join(f), bin.join(f)).unwrap();
+    }
+    let o = run(&[]);
+    ok(&o);
+    let err = String::from_utf8_lossy(&o.stderr);
+    let beside = bin.join("unet-table1.safetensors");
+    assert!(
+        err.contains(&format!("UNet model: {}", beside.display())),
+        "{err}"
+    );
+    let o = run(&[("MOCOMP_MODEL_DIR", "/nowhere")]);
+    user_error(
+        &o,
+        "MOCOMP_MODEL_DIR=/nowhere: looked for /nowhere/unet-table1.safetensors",
+    );
+}

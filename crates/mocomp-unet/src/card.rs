@@ -38,8 +38,15 @@ impl ModelCard {
             msg: m,
         };
         let text = std::fs::read_to_string(path).map_err(|e| io(e.to_string()))?;
-        let card: ModelCard =
-            serde_json::from_str(&text).map_err(|e| io(format!("bad model card: {e}")))?;
+        Self::from_json(&text, &path.display().to_string())
+    }
+
+    /// Parses a card's JSON (`origin` names it in errors).
+    pub fn from_json(text: &str, origin: &str) -> Result<Self, UnetError> {
+        let card: ModelCard = serde_json::from_str(text).map_err(|e| UnetError::Io {
+            path: origin.to_string(),
+            msg: format!("bad model card: {e}"),
+        })?;
         card.architecture.validate()?;
         Ok(card)
     }

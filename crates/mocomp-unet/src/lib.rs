@@ -19,7 +19,9 @@ pub use card::ModelCard;
 pub use net::{Unet, UnetConfig};
 pub use segmenter::{InferenceMode, UnetSegmenter};
 pub use train::{Batch, EpochReport, TrainConfig, TrainData, TrainState, Trainer};
-pub use weights::{read_state_dict, safetensors_bytes, RawTensor, StateDict};
+pub use weights::{
+    read_state_dict, safetensors_bytes, state_dict_from_bytes, RawTensor, StateDict,
+};
 
 /// Errors of the network crate; every message names the file, key or field.
 #[derive(Debug, thiserror::Error)]

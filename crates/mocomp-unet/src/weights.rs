@@ -44,6 +44,22 @@ pub fn read_state_dict(path: &Path) -> Result<StateDict, UnetError> {
     }
 }
 
+/// Reads a safetensors state dict from memory (weights embedded in a
+/// binary); `name` says where the bytes came from in errors. PyTorch `.pth`
+/// needs a file ([`read_state_dict`]).
+pub fn state_dict_from_bytes(bytes: &[u8], name: &str) -> Result<StateDict, UnetError> {
+    let err = |m: String| UnetError::Weights {
+        file: name.to_string(),
+        msg: m,
+    };
+    if bytes.starts_with(b"PK") || bytes.first() == Some(&0x80) {
+        return Err(err(
+            "PyTorch .pth weights load from a file only; convert them to safetensors".into(),
+        ));
+    }
+    read_safetensors(bytes).map_err(err)
+}
+
 fn read_pth(path: &Path) -> Result<StateDict, String> {
     let reader = pytorch_reader::PytorchReader::new(path).map_err(|e| e.to_string())?;
     let mut out = StateDict::new();

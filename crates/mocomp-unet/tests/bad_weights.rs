@@ -134,3 +134,16 @@ fn bad_real_time_settings_are_rejected() {
     .unwrap();
     assert!(e.to_string().contains("multiple of 32"), "{e}");
 }
+
+#[test]
+fn weights_in_memory_read_as_from_their_file_and_pth_bytes_are_refused() {
+    let path = fixture("table1.safetensors");
+    let bytes = std::fs::read(&path).unwrap();
+    let from_file = read_state_dict(&path).unwrap();
+    let from_bytes = mocomp_unet::state_dict_from_bytes(&bytes, "embedded").unwrap();
+    assert_eq!(from_file, from_bytes);
+    let e = mocomp_unet::state_dict_from_bytes(b"PK\x03\x04 not really", "embedded").unwrap_err();
+    assert!(e.to_string().contains("embedded"), "{e}");
+    let e = mocomp_unet::state_dict_from_bytes(b"garbage!", "embedded").unwrap_err();
+    assert!(e.to_string().contains("embedded"), "{e}");
+}
