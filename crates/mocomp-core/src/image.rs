@@ -66,15 +66,16 @@ impl BScan {
     /// Builds a B-scan from a row-major image (`img[row * width + col]`), as
     /// image files store it.
     pub fn from_row_major(width: usize, height: usize, img: &[u8]) -> Result<Self, CoreError> {
-        if img.len() != width * height {
+        if width.checked_mul(height) != Some(img.len()) {
             return Err(CoreError::SizeMismatch {
                 expected_cols: width,
                 expected_rows: height,
                 got: format!("{} bytes", img.len()),
             });
         }
-        let mut data = vec![0u8; width * height];
-        for (r, line) in img.chunks_exact(width).enumerate() {
+        let mut data = vec![0u8; img.len()];
+        // A zero-width image has no pixels (and `chunks_exact(0)` panics).
+        for (r, line) in img.chunks_exact(width.max(1)).enumerate() {
             for (c, &v) in line.iter().enumerate() {
                 data[c * height + r] = v;
             }
@@ -269,6 +270,10 @@ mod tests {
     #[test]
     fn wrong_size_is_an_error() {
         assert!(BScan::from_row_major(4, 3, &[0; 11]).is_err());
+        // Found by fuzzing: a zero-width image panicked; sizes overflowed.
+        let empty = BScan::from_row_major(0, 5, &[]).unwrap();
+        assert_eq!((empty.a_scans(), empty.rows()), (0, 5));
+        assert!(BScan::from_row_major(usize::MAX, 2, &[0; 2]).is_err());
         let b = BScan::zeros(10, 64);
         assert!(b.check_size(&ScanGeometry::default()).is_err());
     }

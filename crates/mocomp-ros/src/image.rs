@@ -58,15 +58,21 @@ impl Image {
             e => return Err(ImageError::Encoding(e.to_string())),
         };
         let step = self.step as usize;
-        if step < w * bpp || self.data.len() < step * h {
+        // Widths and heights are a peer's u32s: the products saturate.
+        let row_bytes = w.saturating_mul(bpp);
+        if step < row_bytes || self.data.len() < step.saturating_mul(h) {
             return Err(ImageError::Size {
                 width: w,
                 height: h,
                 encoding: self.encoding.clone(),
                 step,
                 bytes: self.data.len(),
-                needed: w * bpp * h,
+                needed: row_bytes.saturating_mul(h),
             });
+        }
+        if w == 0 {
+            // No pixels, however many (empty) rows are declared.
+            return Ok(Vec::new());
         }
         let mut px = vec![0u8; w * h];
         for r in 0..h {
@@ -153,5 +159,20 @@ mod tests {
             .unwrap_err()
             .to_string()
             .contains("needs at least 3"));
+    }
+
+    /// 32FC1 of 2^31 x 2^31 overflowed the size in the error (found by
+    /// fuzzing); a zero-width image of 2^32 - 1 rows looped over every
+    /// empty row (found beside it).
+    #[test]
+    fn hostile_sizes_are_errors_or_empty_quickly() {
+        let mut huge = img("32FC1", 4, &[0; 8]);
+        (huge.width, huge.height, huge.step) = (1 << 31, 1 << 31, u32::MAX);
+        assert!(matches!(to_gray8(&huge), Err(ImageError::Size { .. })));
+        let mut empty = img("mono8", 1, &[]);
+        (empty.width, empty.height, empty.step) = (0, u32::MAX, 0);
+        let t = std::time::Instant::now();
+        assert_eq!(to_gray8(&empty).unwrap(), Vec::<u8>::new());
+        assert!(t.elapsed() < std::time::Duration::from_millis(100));
     }
 }
