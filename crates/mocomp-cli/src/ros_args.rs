@@ -265,6 +265,11 @@ pub struct TwinNodeArgs {
     /// heard (another node): the arrival of the first non-zero command.
     #[arg(long, default_value = "/mocomp/engaged_stamp_s")]
     engaged_topic: String,
+    /// The pump trigger (`std_msgs/Bool`) the twin's syringe pump obeys;
+    /// while it pumps the twin judges the injection as the in-process
+    /// runner does (bleb, vitreous, RPE violation) and reports it.
+    #[arg(long, default_value = "/mocomp/pump")]
+    pump_topic: String,
 }
 
 /// `mocomp twin-node`.
@@ -286,6 +291,7 @@ pub fn twin_node(a: &TwinNodeArgs, args: RosArgs) -> Result<()> {
         record: a.record.clone(),
         stats: a.stats.clone(),
         engaged_topic: a.engaged_topic.clone(),
+        pump_topic: a.pump_topic.clone(),
     };
     settings.validate().map_err(user)?;
     let mut cfg = load_experiment(&a.experiment)?;

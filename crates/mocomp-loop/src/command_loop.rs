@@ -77,7 +77,19 @@ impl CommandLoop {
         controller: Box<dyn Controller>,
         insertion: Option<InsertionController>,
     ) -> Result<Self, LoopError> {
-        let engage = EngageRule::new(&cfg.task, cfg.scan_period_s);
+        Self::starting_at(cfg, controller, insertion, 0.0)
+    }
+
+    /// [`Self::new`] for a task that starts at `start_s` (a node given a
+    /// new task while it runs): the warm-up, the insertion's time-out and
+    /// the supervisor's data age count from then.
+    pub fn starting_at(
+        cfg: &LoopConfig,
+        controller: Box<dyn Controller>,
+        insertion: Option<InsertionController>,
+        start_s: f64,
+    ) -> Result<Self, LoopError> {
+        let engage = EngageRule::new(&cfg.task, cfg.scan_period_s).starting_at(start_s);
         let warmup_s = engage.warmup_s();
         let (timeout_s, inject_len_s) = match &cfg.task {
             TaskConfig::Injection {
@@ -98,7 +110,7 @@ impl CommandLoop {
         let supervised = cfg.supervisor.enabled && (!is_paper || cfg.supervisor.supervise_paper);
         let supervisor = if supervised {
             Some(
-                Supervisor::new(cfg.supervisor.rules, 0.0)
+                Supervisor::new(cfg.supervisor.rules, start_s)
                     .map_err(|e| LoopError::Config(e.to_string()))?,
             )
         } else {
@@ -124,12 +136,12 @@ impl CommandLoop {
             supervisor,
             prev_fired: ReasonSet::EMPTY,
             engage,
-            timeout_s,
+            timeout_s: start_s + timeout_s,
             inject_len_s,
             t_inject_start: f64::NAN,
             insertion_ff,
             tick_period_s,
-            next_tick_s: 0.0,
+            next_tick_s: start_s,
             requested: TipVelocity::ZERO,
             insertion_cmd: TipVelocity::ZERO,
             last_scan: None,
@@ -149,6 +161,18 @@ impl CommandLoop {
     }
     pub fn inject_len_s(&self) -> f64 {
         self.inject_len_s
+    }
+    /// Restarts the injection's clock at `t` for `len_s` (an operator's
+    /// "inject" after an insertion that holds the depth): the loop keeps
+    /// compensating in the retina and ends `len_s` from now. Only in the
+    /// injection phase; returns whether it took.
+    pub fn restart_injection(&mut self, t: f64, len_s: f64) -> bool {
+        if self.phase != Phase::Inject || !(len_s.is_finite() && len_s >= 0.0) {
+            return false;
+        }
+        self.t_inject_start = t;
+        self.inject_len_s = len_s;
+        true
     }
     pub fn controller(&self) -> &dyn Controller {
         self.controller.as_ref()

@@ -364,6 +364,12 @@ impl Driver {
         Ok(end)
     }
 
+    /// Restarts the injection's clock (see
+    /// [`CommandLoop::restart_injection`]); not a recorded call.
+    pub fn restart_injection(&mut self, t: f64, len_s: f64) -> bool {
+        self.lp.restart_injection(t, len_s)
+    }
+
     /// After the adapter's bookkeeping: the injection ends when the pump
     /// has delivered the volume. Returns whether the robot must be stopped.
     pub fn end_injection(&mut self, t: f64, obs: &mut dyn LoopObserver) -> Result<bool, LoopError> {

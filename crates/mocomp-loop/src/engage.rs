@@ -32,6 +32,8 @@ pub const TURN_GAP_PERIODS: f64 = 15.0 / 11.0;
 /// The engagement rule of a task, with its state.
 #[derive(Debug, Clone, PartialEq)]
 pub struct EngageRule {
+    /// When the task started (s): the warm-up counts from here.
+    start_s: f64,
     warmup_s: f64,
     mode: Engage,
     /// The longest wait after the warm-up and the grace after it (both 0
@@ -66,6 +68,7 @@ impl EngageRule {
             (0.0, 0.0)
         };
         EngageRule {
+            start_s: 0.0,
             warmup_s,
             mode,
             max_wait_s,
@@ -89,8 +92,16 @@ impl EngageRule {
         self.warmup_s + self.max_wait_s + self.grace_s
     }
 
+    /// The same rule for a task that starts at `start_s` (its warm-up and
+    /// waits count from then).
+    pub fn starting_at(mut self, start_s: f64) -> Self {
+        self.start_s = start_s;
+        self
+    }
+
     /// Whether compensation engages at `t` (in the warm-up phase).
     pub fn due(&self, t: f64) -> bool {
+        let t = t - self.start_s;
         let due = match self.mode {
             Engage::Immediately => true,
             Engage::AtTurningPoint => self.ready || t >= self.max_warmup_s(),
@@ -113,8 +124,9 @@ impl EngageRule {
             }
         }
         // Past the longest wait every scan counts as a turning point.
+        let t = t - self.start_s;
         let overdue = t >= self.warmup_s + self.max_wait_s;
-        if t >= self.warmup_s && controller.ready(t, turning || overdue) {
+        if t >= self.warmup_s && controller.ready(t + self.start_s, turning || overdue) {
             self.ready = true;
         }
         if m.ilm_median_um.is_some() {

@@ -51,6 +51,12 @@ pub struct RobotConfig {
     pub z_sign: f64,
     /// A pose older than this is no pose: the supervisor holds (s).
     pub pose_timeout_s: f64,
+    /// The needle's direction in the end effector's frame: the pose's
+    /// orientation turns it into the tool axis an insertion follows
+    /// (assumed +Z; not verified on SHER 2.0).
+    pub needle_axis: [f64; 3],
+    /// A `retract` request withdraws the needle this far along Z (um).
+    pub retract_um: f64,
 }
 
 impl Default for RobotConfig {
@@ -58,8 +64,32 @@ impl Default for RobotConfig {
         RobotConfig {
             z_sign: -1.0,
             pose_timeout_s: 0.3,
+            needle_axis: [0.0, 0.0, 1.0],
+            retract_um: 500.0,
         }
     }
+}
+
+/// What the node does when it starts.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum StartTask {
+    /// The experiment config's task, at once.
+    #[default]
+    Config,
+    /// Nothing until a request on the task topic.
+    Idle,
+}
+
+/// How the pump is triggered.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum PumpType {
+    /// `std_msgs/Bool`: true while pumping.
+    #[default]
+    Bool,
+    /// `std_msgs/Float64`: the rate (ml/min) while pumping, 0 otherwise.
+    Rate,
 }
 
 /// The node itself.
@@ -77,6 +107,16 @@ pub struct NodeSection {
     pub stale_after_s: f64,
     /// Stop after this long (s); `None`: until SIGINT/SIGTERM.
     pub duration_s: Option<f64>,
+    /// At start: the config's task, or nothing until a request.
+    pub start_task: StartTask,
+    /// Operator requests (`std_msgs/String`: hold, insert D, inject S,
+    /// inject D S, retract, stop).
+    pub task_topic: String,
+    /// The task's state (`std_msgs/String`, latched).
+    pub task_state_topic: String,
+    /// The pump trigger (empty: none published).
+    pub pump_topic: String,
+    pub pump_type: PumpType,
 }
 
 impl Default for NodeSection {
@@ -86,6 +126,11 @@ impl Default for NodeSection {
             state_prefix: "~".into(),
             stale_after_s: 1.0,
             duration_s: None,
+            start_task: StartTask::Config,
+            task_topic: "~task".into(),
+            task_state_topic: "~task_state".into(),
+            pump_topic: "~pump".into(),
+            pump_type: PumpType::Bool,
         }
     }
 }
@@ -236,6 +281,13 @@ impl NodeConfig {
             if !(v.is_finite() && v > 0.0) {
                 return bad(format!("{name} must be a positive number of seconds"));
             }
+        }
+        let a = self.robot.needle_axis;
+        if !(a.iter().all(|v| v.is_finite()) && a.iter().map(|v| v * v).sum::<f64>() > 1e-12) {
+            return bad("robot.needle_axis must be a non-zero vector".into());
+        }
+        if !(self.robot.retract_um.is_finite() && self.robot.retract_um > 0.0) {
+            return bad("robot.retract_um must be a positive distance".into());
         }
         if let Some(d) = self.node.duration_s {
             if !(d.is_finite() && d > 0.0) {

@@ -164,10 +164,92 @@ pub enum PoseIn {
 }
 
 impl PoseIn {
-    pub fn try_recv(&self) -> Option<Result<Vector3, RosError>> {
+    /// The next pose: position (mm) and orientation.
+    pub fn try_recv(&self) -> Option<Result<(Vector3, Quaternion), RosError>> {
         match self {
-            PoseIn::Authors(s) => s.try_recv().map(|r| r.map(|m| m.translation)),
-            PoseIn::Crtk(s) => s.try_recv().map(|r| r.map(|m| m.position)),
+            PoseIn::Authors(s) => s.try_recv().map(|r| r.map(|m| (m.translation, m.rotation))),
+            PoseIn::Crtk(s) => s.try_recv().map(|r| r.map(|m| (m.position, m.orientation))),
+        }
+    }
+}
+
+/// `v` rotated by the unit quaternion `q`.
+fn rotate(q: &Quaternion, v: [f64; 3]) -> [f64; 3] {
+    let u = [q.x, q.y, q.z];
+    let cross = |a: [f64; 3], b: [f64; 3]| {
+        [
+            a[1] * b[2] - a[2] * b[1],
+            a[2] * b[0] - a[0] * b[2],
+            a[0] * b[1] - a[1] * b[0],
+        ]
+    };
+    let c1 = cross(u, v);
+    let c2 = cross(u, c1);
+    [
+        v[0] + 2.0 * (q.w * c1[0] + c2[0]),
+        v[1] + 2.0 * (q.w * c1[1] + c2[1]),
+        v[2] + 2.0 * (q.w * c1[2] + c2[2]),
+    ]
+}
+
+/// The needle's direction in the OCT frame (x along the fast axis, z
+/// down), unit length, from the end effector's orientation `q` and the
+/// needle's axis in the end effector's frame: `None` when `q` is not a
+/// rotation or the needle lies in the B-scan's normal.
+pub fn tool_axis(q: &Quaternion, needle_axis: [f64; 3], z_sign: f64) -> Option<(f64, f64)> {
+    let n = (q.x * q.x + q.y * q.y + q.z * q.z + q.w * q.w).sqrt();
+    if !(n.is_finite() && (n - 1.0).abs() < 0.01) {
+        return None;
+    }
+    let q = Quaternion {
+        x: q.x / n,
+        y: q.y / n,
+        z: q.z / n,
+        w: q.w / n,
+    };
+    let d = rotate(&q, needle_axis);
+    let (ax, az) = (d[0], z_sign * d[2]);
+    let len = (ax * ax + az * az).sqrt();
+    (len.is_finite() && len > 1e-6).then(|| (ax / len, az / len))
+}
+
+/// The orientation whose rotation takes the end effector's +Z to the
+/// needle's direction `axis` (OCT frame): what the twin's robot reports.
+pub fn orientation_for(axis: (f64, f64), z_sign: f64) -> Quaternion {
+    let b = [axis.0, 0.0, z_sign * axis.1];
+    let (cx, cy, w) = (-b[1], b[0], 1.0 + b[2]);
+    let n = (cx * cx + cy * cy + w * w).sqrt();
+    if n < 1e-9 {
+        // Straight down the robot's -Z: half a turn about X.
+        return Quaternion {
+            x: 1.0,
+            y: 0.0,
+            z: 0.0,
+            w: 0.0,
+        };
+    }
+    Quaternion {
+        x: cx / n,
+        y: cy / n,
+        z: 0.0,
+        w: w / n,
+    }
+}
+
+/// The pump trigger: `std_msgs/Bool` (on/off) or `std_msgs/Float64`
+/// (the rate in ml/min, 0 off).
+pub enum PumpOut {
+    Bool(Publisher<mocomp_ros::msg::Bool>),
+    Rate(Publisher<mocomp_ros::msg::Float64>, f64),
+}
+
+impl PumpOut {
+    pub fn send(&mut self, on: bool) {
+        match self {
+            PumpOut::Bool(p) => p.publish(&mocomp_ros::msg::Bool { data: on }),
+            PumpOut::Rate(p, rate) => p.publish(&mocomp_ros::msg::Float64 {
+                data: if on { *rate } else { 0.0 },
+            }),
         }
     }
 }
@@ -179,11 +261,11 @@ pub enum PoseOut {
 }
 
 impl PoseOut {
-    pub fn send(&mut self, p_mm: Vector3, stamp_s: f64) {
+    pub fn send(&mut self, p_mm: Vector3, orientation: Quaternion, stamp_s: f64) {
         match self {
             PoseOut::Authors(p) => p.publish(&Transform {
                 translation: p_mm,
-                rotation: Quaternion::default(),
+                rotation: orientation,
             }),
             PoseOut::Crtk(p, seq) => {
                 *seq = seq.wrapping_add(1);
@@ -194,10 +276,43 @@ impl PoseOut {
                         frame_id: String::new(),
                     },
                     position: p_mm,
-                    orientation: Quaternion::default(),
+                    orientation,
                 })
             }
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The twin's orientation gives back its needle axis, for both frames'
+    /// signs; identity is a vertical needle; a non-rotation is none.
+    #[test]
+    fn the_tool_axis_comes_from_the_orientation() {
+        for z_sign in [1.0, -1.0] {
+            for tan in [0.0f64, 0.3, 1.2] {
+                let n = (1.0 + tan * tan).sqrt();
+                let axis = (tan / n, 1.0 / n);
+                let q = orientation_for(axis, z_sign);
+                let back = tool_axis(&q, [0.0, 0.0, 1.0], z_sign).unwrap();
+                assert!(
+                    (back.0 - axis.0).abs() < 1e-12 && (back.1 - axis.1).abs() < 1e-12,
+                    "{z_sign} {tan}: {back:?}"
+                );
+            }
+        }
+        let down = tool_axis(&Quaternion::default(), [0.0, 0.0, -1.0], -1.0).unwrap();
+        assert_eq!(down, (0.0, 1.0));
+        let zero = Quaternion {
+            x: 0.0,
+            y: 0.0,
+            z: 0.0,
+            w: 0.0,
+        };
+        assert!(tool_axis(&zero, [0.0, 0.0, 1.0], -1.0).is_none());
+        assert!(tool_axis(&Quaternion::default(), [0.0, 1.0, 0.0], -1.0).is_none());
     }
 }
 

@@ -18,10 +18,11 @@ pub mod io;
 pub mod logging;
 pub mod node;
 pub mod params;
+pub mod task;
 pub mod twin_node;
 pub mod worker;
 
-pub use config::{NodeConfig, NodeSection, OctConfig, RobotConfig, RosLink};
+pub use config::{NodeConfig, NodeSection, OctConfig, PumpType, RobotConfig, RosLink, StartTask};
 pub use node::run_node;
 pub use twin_node::{run_twin_node, TwinNodeSettings};
 

@@ -4,16 +4,18 @@
 //! back; the robot pose and the velocity commands go over ROS.
 
 use crate::config::NodeConfig;
-use crate::io::{self, PoseIn, Problems, VelocityOut};
+use crate::config::{PumpType, StartTask};
+use crate::io::{self, PoseIn, Problems, PumpOut, VelocityOut};
+use crate::task::{self, TaskRequest};
 use crate::worker::{BscanJob, Done, PerceptionWorker, PIPELINE_DEPTH};
 use crate::NodeError;
 use mocomp_control::ReasonSet;
 use mocomp_core::{BScan, TipPosition, TipVelocity};
-use mocomp_experiment::runner::trial_controller;
+use mocomp_experiment::runner::{make_insertion, trial_controller};
 use mocomp_experiment::{ExperimentConfig, TaskConfig};
 use mocomp_loop::{
     BscanArrival, CommandLoop, Driver, LoopError, LoopObserver, MeasuredScan, NoObserver,
-    Perception, Plant, ScanArrival, Slot, TrialStart,
+    Perception, Phase, Plant, ScanArrival, Slot, TrialStart,
 };
 use mocomp_perception::Segmenter;
 use mocomp_record::{Recorder, RunInfo};
@@ -87,6 +89,8 @@ fn percentile(v: &mut [f64], p: f64) -> f64 {
 /// What the node counted.
 #[derive(Default)]
 struct Counts {
+    /// The tasks' states, in order.
+    tasks: Vec<String>,
     scans_used: u64,
     latencies_ms: Vec<f64>,
     problems: Problems,
@@ -94,13 +98,15 @@ struct Counts {
     network: BTreeMap<String, u64>,
 }
 
-/// Checks `cfg` for the node: a hold-distance task and a segmenter that
+/// Checks `cfg` for the node: one task at a time and a segmenter that
 /// reads real scans.
 pub fn check_loop_config(cfg: &ExperimentConfig) -> Result<(), NodeError> {
-    if !matches!(cfg.task, TaskConfig::HoldDistance { .. }) {
-        return Err(NodeError::Config(
-            "the node runs hold-distance tasks (compensation); insertion and injection over ROS are not supported yet".into(),
-        ));
+    if let TaskConfig::Injection { trials, .. } = &cfg.task {
+        if *trials != 1 {
+            return Err(NodeError::Config(format!(
+                "over ROS the node runs one injection at a time: task.trials must be 1, not {trials} (request the next one on the task topic)"
+            )));
+        }
     }
     if matches!(
         cfg.segmenter,
@@ -132,9 +138,40 @@ fn as_run(cfg: &ExperimentConfig, hw: &NodeConfig) -> ExperimentConfig {
     cfg
 }
 
-/// Runs the node until SIGINT/SIGTERM or `hw.node.duration_s`: the loop of
-/// `cfg` (its task, controller, supervisor, pipeline; never its twin) on
-/// the hardware of `hw`. Records to `record`, writes statistics to `stats`.
+/// The task topics: requests in, state and pump out.
+struct TaskPubs {
+    requests: Subscriber<RosString>,
+    state: Publisher<RosString>,
+    pump: Option<PumpOut>,
+}
+
+impl TaskPubs {
+    fn new(rn: &Node, hw: &NodeConfig, cfg: &ExperimentConfig) -> Result<Self, NodeError> {
+        let rate = match &cfg.task {
+            TaskConfig::Injection {
+                rate_ml_per_min, ..
+            } => *rate_ml_per_min,
+            TaskConfig::HoldDistance { .. } => 1.0,
+        };
+        let topic = &hw.node.pump_topic;
+        let pump = match (topic.is_empty(), hw.node.pump_type) {
+            (true, _) => None,
+            (false, PumpType::Bool) => Some(PumpOut::Bool(rn.advertise(topic, true)?)),
+            (false, PumpType::Rate) => Some(PumpOut::Rate(rn.advertise(topic, true)?, rate)),
+        };
+        Ok(TaskPubs {
+            requests: rn.subscribe(&hw.node.task_topic, 16)?,
+            state: rn.advertise(&hw.node.task_state_topic, true)?,
+            pump,
+        })
+    }
+}
+
+/// Runs the node until SIGINT/SIGTERM, `rosnode kill` or
+/// `hw.node.duration_s`: the loop of `cfg` (its task, controller,
+/// supervisor, pipeline; never its twin) on the hardware of `hw`, and the
+/// tasks an operator requests. Records to `record`, writes statistics to
+/// `stats`.
 pub fn run_node(
     hw: &NodeConfig,
     cfg: &ExperimentConfig,
@@ -147,15 +184,11 @@ pub fn run_node(
     io::install_signal_handlers();
     let g = hw.oct.geometry;
     let cfg = &as_run(cfg, hw);
-    let loop_cfg = cfg.loop_config();
     let perception = Perception::new(segmenter, &g, cfg.seed);
-    let controller = trial_controller(cfg, cfg.seed)?;
-    let lp = CommandLoop::new(&loop_cfg, controller, None)?;
     // As the twin runner: B-scans stream only where the segmenter can take
     // them one at a time and the controller uses them.
-    let stream =
-        loop_cfg.pipeline.stream_bscans && perception.streams() && lp.controller().uses_bscans();
-    let mut driver = Driver::new(0, lp).with_predictions();
+    let uses_bscans = trial_controller(cfg, cfg.seed)?.uses_bscans();
+    let stream = cfg.pipeline.stream_bscans && perception.streams() && uses_bscans;
     let mut worker = PerceptionWorker::new(perception, &g)?;
 
     let rn = io::connect(&hw.ros, &hw.node.name)?;
@@ -173,6 +206,7 @@ pub fn run_node(
     let mut vel = VelocityOut::new(&rn, &hw.ros)?;
     io::install_panic_stop(vel.emergency());
     let mut state = StatePubs::new(&rn, &hw.node.state_prefix)?;
+    let mut tasks = TaskPubs::new(&rn, hw, cfg)?;
     let _rosout = crate::logging::Rosout::start(
         &rn,
         vec![
@@ -195,24 +229,21 @@ pub fn run_node(
         Some(r) => r,
         None => &mut no,
     };
-    obs.trial_start(&TrialStart {
-        trial: 0,
-        seed: cfg.seed,
-        tool_axis: [0.0, 1.0],
-    })?;
     log::info!(
-        "{who} at {}: B-scans on {}, pose on {}, velocities on {} ({} controller, {} segmenter, z_sign {})",
+        "{who} at {}: B-scans on {}, pose on {}, velocities on {} ({} controller, {} segmenter, z_sign {}); requests on {}, pump on {}",
         rn.uri(),
         images.topic(),
         rn.resolve(&hw.ros.pose_topic()),
         rn.resolve(&hw.ros.velocity_topic()),
         cfg.controller.kind_name(),
         cfg.segmenter.name(),
-        hw.robot.z_sign
+        hw.robot.z_sign,
+        tasks.requests.topic(),
+        if hw.node.pump_topic.is_empty() { "(none)".to_string() } else { rn.resolve(&hw.node.pump_topic) },
     );
     if stream {
         log::info!("{who}: B-scans stream: each is measured as it arrives");
-    } else if loop_cfg.pipeline.stream_bscans {
+    } else if cfg.pipeline.stream_bscans {
         log::info!(
             "{who}: pipeline.stream_bscans: whole B5-scans are measured (the segmenter or the controller does not take single B-scans)"
         );
@@ -228,6 +259,7 @@ pub fn run_node(
     let mut counts = Counts::default();
     let mut run = NodeLoop {
         hw,
+        base: cfg,
         node: &rn,
         who: &who,
         t0: io::wall_s(),
@@ -241,24 +273,33 @@ pub fn run_node(
         started: false,
         next_idle_zero_s: 0.0,
         last_fired: None,
+        mode: Mode::Idle,
+        pending: match hw.node.start_task {
+            StartTask::Config => Some(Pending::Config),
+            StartTask::Idle => None,
+        },
+        waiting_said: false,
+        tool_axis: None,
+        tasks_started: 0,
+        supervisor_counts: BTreeMap::new(),
     };
     let result = run.run(
-        &mut driver,
         &mut worker,
         &mut plant,
         &mut state,
+        &mut tasks,
         obs,
         &mut counts,
     );
     // Whatever happened: the safe state.
     plant.vel.stop(io::wall_s());
+    if let Some(p) = tasks.pump.as_mut() {
+        p.send(false);
+    }
     let commands = plant.commands;
+    run.close_task();
+    let supervisor = (!run.supervisor_counts.is_empty()).then(|| run.supervisor_counts.clone());
     let finished = recorder.map(|r| r.finish());
-    let supervisor = driver.command_loop().supervisor().map(|s| {
-        s.counts()
-            .map(|(r, n)| (r.name().to_string(), n))
-            .collect::<BTreeMap<_, _>>()
-    });
     counts.network = rn.stats().counts();
     summarise(&who, &counts, commands, supervisor, stats)?;
     drop(_rosout);
@@ -295,6 +336,7 @@ fn summarise(
         "problems": counts.problems.counts,
         "network": counts.network,
         "supervisor": supervisor,
+        "tasks": counts.tasks,
     });
     let text = serde_json::to_string_pretty(&s).unwrap_or_default() + "\n";
     std::fs::write(path, text).map_err(|source| NodeError::Write {
@@ -303,9 +345,44 @@ fn summarise(
     })
 }
 
+/// What the node is to start once it can (an injection needs the tool
+/// axis from a pose first).
+#[derive(Debug, Clone, Copy, PartialEq)]
+enum Pending {
+    /// The experiment config's own task.
+    Config,
+    Request(TaskRequest),
+}
+
+/// A task under way.
+struct Active {
+    driver: Driver,
+    /// `hold`, `insert`, `inject`.
+    kind: &'static str,
+    /// Whether the pump runs in the injection phase (an `insert` holds the
+    /// depth with the pump off until `inject SECONDS`).
+    pump_armed: bool,
+    pump_on: bool,
+}
+
+/// What the node is doing.
+enum Mode {
+    /// Zero velocity at 10 Hz.
+    Idle,
+    Task(Box<Active>),
+    /// Withdrawing along Z from `from_z_um` (OCT depth) until `until_s`.
+    Retract {
+        from_z_um: Option<f64>,
+        until_s: f64,
+        next_s: f64,
+    },
+}
+
 /// The node's loop state: ROS inputs to the driver.
 struct NodeLoop<'a> {
     hw: &'a NodeConfig,
+    /// The experiment config as run (requests derive theirs from it).
+    base: &'a ExperimentConfig,
     node: &'a Node,
     who: &'a str,
     /// Wall-clock time of the node's start (s): node time is relative.
@@ -327,6 +404,15 @@ struct NodeLoop<'a> {
     next_idle_zero_s: f64,
     /// The supervisor's active rules, as last published (`None`: never).
     last_fired: Option<ReasonSet>,
+    mode: Mode,
+    pending: Option<Pending>,
+    /// "Waiting for the orientation" said for the pending task.
+    waiting_said: bool,
+    /// The needle's direction (OCT frame) from the last pose's orientation.
+    tool_axis: Option<(f64, f64)>,
+    tasks_started: usize,
+    /// Supervisor interventions of the tasks so far, by rule.
+    supervisor_counts: BTreeMap<String, u64>,
 }
 
 impl NodeLoop<'_> {
@@ -334,12 +420,270 @@ impl NodeLoop<'_> {
         io::wall_s() - self.t0
     }
 
+    fn driver(&mut self) -> Option<&mut Driver> {
+        match &mut self.mode {
+            Mode::Task(a) => Some(&mut a.driver),
+            _ => None,
+        }
+    }
+
+    /// Ends the task under way (its supervisor's counts kept).
+    fn close_task(&mut self) {
+        if let Mode::Task(a) = std::mem::replace(&mut self.mode, Mode::Idle) {
+            if let Some(s) = a.driver.command_loop().supervisor() {
+                for (r, n) in s.counts() {
+                    *self
+                        .supervisor_counts
+                        .entry(r.name().to_string())
+                        .or_insert(0) += n;
+                }
+            }
+        }
+    }
+
+    fn say_state(&self, tasks: &mut TaskPubs, what: &str, counts: &mut Counts) {
+        log::info!("{}: task: {what}", self.who);
+        counts.tasks.push(what.to_string());
+        tasks.state.publish(&RosString {
+            data: what.to_string(),
+        });
+    }
+
+    fn set_pump(&self, tasks: &mut TaskPubs, a: &mut Active, on: bool) {
+        if a.pump_on != on {
+            a.pump_on = on;
+            log::info!("{}: pump {}", self.who, if on { "on" } else { "off" });
+            if let Some(p) = tasks.pump.as_mut() {
+                p.send(on);
+            }
+        }
+    }
+
+    /// Starts the pending task if it can start now.
+    fn start_pending(
+        &mut self,
+        t: f64,
+        tasks: &mut TaskPubs,
+        obs: &mut dyn LoopObserver,
+        counts: &mut Counts,
+    ) -> Result<(), NodeError> {
+        let Some(p) = self.pending else { return Ok(()) };
+        let (cfg, kind, pump_armed) = match p {
+            Pending::Config => (
+                self.base.clone(),
+                if matches!(self.base.task, TaskConfig::Injection { .. }) {
+                    "inject"
+                } else {
+                    "hold"
+                },
+                true,
+            ),
+            Pending::Request(r) => {
+                let Some(c) = task::config_for(self.base, r) else {
+                    return Ok(());
+                };
+                let kind = match r {
+                    TaskRequest::Hold => "hold",
+                    TaskRequest::Insert { .. } => "insert",
+                    _ => "inject",
+                };
+                (c, kind, kind == "inject")
+            }
+        };
+        let injection = matches!(cfg.task, TaskConfig::Injection { .. });
+        if injection && self.tool_axis.is_none() {
+            if !self.waiting_said {
+                log::info!(
+                    "{}: {kind}: waiting for the robot's pose (the needle's axis)",
+                    self.who
+                );
+                self.waiting_said = true;
+            }
+            return Ok(());
+        }
+        self.pending = None;
+        self.waiting_said = false;
+        self.close_task();
+        let axis = self.tool_axis.unwrap_or((0.0, 1.0));
+        let controller = trial_controller(&cfg, cfg.seed)?;
+        let insertion = make_insertion(&cfg, axis)?;
+        // The config's task starts at the node's origin (its recording
+        // replays to the same commands); a request starts when it came.
+        let start_s = if p == Pending::Config { 0.0 } else { t };
+        let lp = CommandLoop::starting_at(&cfg.loop_config(), controller, insertion, start_s)?;
+        let trial = self.tasks_started;
+        self.tasks_started += 1;
+        obs.trial_start(&TrialStart {
+            trial,
+            seed: cfg.seed,
+            tool_axis: [axis.0, axis.1],
+        })?;
+        self.mode = Mode::Task(Box::new(Active {
+            driver: Driver::new(trial, lp).with_predictions(),
+            kind,
+            pump_armed,
+            pump_on: false,
+        }));
+        let what = match &cfg.task {
+            TaskConfig::Injection {
+                target_depth,
+                volume_ml,
+                rate_ml_per_min,
+                ..
+            } => format!(
+                "{kind}: inserting to relative depth {target_depth} along ({:.3}, {:.3}){}",
+                axis.0,
+                axis.1,
+                if pump_armed {
+                    format!(
+                        ", then {:.1} s of injection",
+                        60.0 * volume_ml / rate_ml_per_min
+                    )
+                } else {
+                    String::new()
+                }
+            ),
+            TaskConfig::HoldDistance { .. } => "hold: holding the distance".to_string(),
+        };
+        self.say_state(tasks, &what, counts);
+        Ok(())
+    }
+
+    /// One operator request.
+    fn on_request(
+        &mut self,
+        text: &str,
+        t: f64,
+        plant: &mut RosPlant,
+        tasks: &mut TaskPubs,
+        counts: &mut Counts,
+    ) {
+        let r = match task::parse(text) {
+            Ok(r) => r,
+            Err(e) => {
+                counts.problems.report(self.who, "bad task request", &e);
+                tasks.state.publish(&RosString {
+                    data: format!("rejected: {e}"),
+                });
+                return;
+            }
+        };
+        log::info!("{}: request `{}`", self.who, text.trim());
+        match r {
+            TaskRequest::Stop | TaskRequest::Retract => {
+                if let Mode::Task(mut a) = std::mem::replace(&mut self.mode, Mode::Idle) {
+                    self.set_pump(tasks, &mut a, false);
+                    self.mode = Mode::Task(a);
+                }
+                self.close_task();
+                self.pending = None;
+                plant
+                    .vel
+                    .send(TipVelocity::ZERO, plant.z_sign, io::wall_s());
+                if r == TaskRequest::Retract {
+                    let speed = task::retract_mm_per_s(self.base);
+                    let dur_s = self.hw.robot.retract_um / 1000.0 / speed;
+                    self.mode = Mode::Retract {
+                        from_z_um: plant.robot(t).map(|p| p.z_um),
+                        until_s: t + dur_s * 1.5 + 0.5,
+                        next_s: t,
+                    };
+                    self.say_state(
+                        tasks,
+                        &format!(
+                            "retract: {:.0} um at {speed} mm/s",
+                            self.hw.robot.retract_um
+                        ),
+                        counts,
+                    );
+                } else {
+                    self.say_state(tasks, "stopped", counts);
+                }
+            }
+            TaskRequest::Inject {
+                depth: None,
+                seconds,
+            } => {
+                let ok = match &mut self.mode {
+                    Mode::Task(a) if a.kind == "insert" => {
+                        let took = a.driver.restart_injection(t, seconds);
+                        if took {
+                            a.kind = "inject";
+                            a.pump_armed = true;
+                        }
+                        took
+                    }
+                    _ => false,
+                };
+                if ok {
+                    self.say_state(
+                        tasks,
+                        &format!("inject: {seconds:.1} s at the depth reached"),
+                        counts,
+                    );
+                } else {
+                    let e =
+                        "`inject SECONDS` needs an insertion at its depth (`insert DEPTH` first)";
+                    counts.problems.report(self.who, "bad task request", e);
+                    tasks.state.publish(&RosString {
+                        data: format!("rejected: {e}"),
+                    });
+                }
+            }
+            r => self.pending = Some(Pending::Request(r)),
+        }
+    }
+
+    /// The retraction under way: up along Z until far enough or too long.
+    fn retract(&mut self, t: f64, plant: &mut RosPlant, tasks: &mut TaskPubs, counts: &mut Counts) {
+        let Mode::Retract {
+            from_z_um,
+            until_s,
+            next_s,
+        } = &mut self.mode
+        else {
+            return;
+        };
+        if from_z_um.is_none() {
+            *from_z_um = plant.robot(t).map(|p| p.z_um);
+        }
+        let far = match (*from_z_um, plant.robot(t)) {
+            (Some(z0), Some(p)) => z0 - p.z_um >= self.hw.robot.retract_um,
+            _ => false,
+        };
+        if far || t >= *until_s {
+            plant
+                .vel
+                .send(TipVelocity::ZERO, plant.z_sign, io::wall_s());
+            self.mode = Mode::Idle;
+            self.say_state(
+                tasks,
+                if far {
+                    "retracted"
+                } else {
+                    "retract: timed out (no pose)"
+                },
+                counts,
+            );
+            return;
+        }
+        if t >= *next_s {
+            *next_s = t + 0.01;
+            let v = TipVelocity {
+                vx_mm_per_s: 0.0,
+                vz_mm_per_s: -task::retract_mm_per_s(self.base),
+            };
+            plant.vel.send(v, plant.z_sign, io::wall_s());
+            plant.commands += 1;
+        }
+    }
+
     fn run(
         &mut self,
-        driver: &mut Driver,
         worker: &mut PerceptionWorker,
         plant: &mut RosPlant,
         state: &mut StatePubs,
+        tasks: &mut TaskPubs,
         obs: &mut dyn LoopObserver,
         counts: &mut Counts,
     ) -> Result<(), NodeError> {
@@ -360,15 +704,33 @@ impl NodeLoop<'_> {
                 return Ok(());
             }
             self.read_poses(plant, counts);
+            while let Some(m) = tasks.requests.try_recv() {
+                match m {
+                    Ok(m) => self.on_request(&m.data, self.now(), plant, tasks, counts),
+                    Err(e) => {
+                        counts
+                            .problems
+                            .report(self.who, "undecodable task request", &e.to_string())
+                    }
+                }
+            }
             let t = self.now();
-            if !self.started && t >= self.next_idle_zero_s {
+            self.start_pending(t, tasks, obs, counts)?;
+            let running = self.started && matches!(self.mode, Mode::Task(_));
+            if matches!(self.mode, Mode::Retract { .. }) {
+                self.retract(t, plant, tasks, counts);
+            } else if !running && t >= self.next_idle_zero_s {
                 self.next_idle_zero_s = t + 0.1;
                 plant
                     .vel
                     .send(TipVelocity::ZERO, plant.z_sign, io::wall_s());
             }
-            if self.started && driver.engage_if_due(t, plant, obs)? {
-                state.engaged.publish(&Float64 { data: self.t0 + t });
+            if running {
+                if let Some(d) = self.driver() {
+                    if d.engage_if_due(t, plant, obs)? {
+                        state.engaged.publish(&Float64 { data: self.t0 + t });
+                    }
+                }
             }
             if let Some(msg) = self.images.recv_timeout(Duration::from_millis(1)) {
                 self.on_image(msg, worker, obs, counts)?;
@@ -376,8 +738,12 @@ impl NodeLoop<'_> {
             // Measured B5-scans (and streamed B-scans) reach the loop in order.
             let t = self.now();
             while let Some(done) = worker.try_done()? {
-                self.on_done(done, t, driver, worker, obs)?;
+                self.on_done(done, t, worker, obs)?;
             }
+            let Mode::Task(a) = &mut self.mode else {
+                continue;
+            };
+            let driver = &mut a.driver;
             plant.sent_at_s.clear();
             driver.deliver(t, plant, obs)?;
             // Each delivered scan sent one command, in order.
@@ -398,7 +764,7 @@ impl NodeLoop<'_> {
                     });
                 }
             }
-            let t = self.now();
+            let t = io::wall_s() - self.t0;
             if self.started {
                 driver.tick(t, plant, obs)?;
             }
@@ -417,18 +783,83 @@ impl NodeLoop<'_> {
                     data: fired.to_string(),
                 });
             }
+            self.end_of_step(t, plant, tasks, obs, counts)?;
         }
+    }
+
+    /// The task's end-of-step rules: the insertion's time-out, a
+    /// supervisor abort, the pump, the injection's end.
+    fn end_of_step(
+        &mut self,
+        t: f64,
+        plant: &mut RosPlant,
+        tasks: &mut TaskPubs,
+        obs: &mut dyn LoopObserver,
+        counts: &mut Counts,
+    ) -> Result<(), NodeError> {
+        let Mode::Task(mut a) = std::mem::replace(&mut self.mode, Mode::Idle) else {
+            return Ok(());
+        };
+        let end = a.driver.end_step(t, obs)?;
+        let mut over: Option<String> = None;
+        if end.stop {
+            over = Some(format!("{}: insertion timed out; stopped", a.kind));
+        }
+        if end.aborted {
+            over = Some(format!(
+                "{}: aborted by the supervisor (pump stopped)",
+                a.kind
+            ));
+        }
+        let phase = a.driver.command_loop().phase();
+        if over.is_none() && phase == Phase::Inject {
+            if a.pump_armed {
+                self.set_pump(tasks, &mut a, true);
+                if a.driver.end_injection(t, obs)? {
+                    over = Some("inject: done (volume delivered); stopped".into());
+                }
+            } else if a.kind == "insert"
+                && !a.pump_on
+                && counts
+                    .tasks
+                    .last()
+                    .is_some_and(|s| !s.starts_with("insert: at depth"))
+            {
+                self.say_state(tasks, "insert: at depth, holding it (pump off)", counts);
+            }
+        }
+        if over.is_none() && phase == Phase::Done {
+            over = Some(format!("{}: done; stopped", a.kind));
+        }
+        match over {
+            Some(what) => {
+                self.set_pump(tasks, &mut a, false);
+                plant
+                    .vel
+                    .send(TipVelocity::ZERO, plant.z_sign, io::wall_s());
+                self.mode = Mode::Task(a);
+                self.close_task();
+                self.say_state(tasks, &what, counts);
+            }
+            None => self.mode = Mode::Task(a),
+        }
+        Ok(())
     }
 
     fn read_poses(&mut self, plant: &mut RosPlant, counts: &mut Counts) {
         while let Some(p) = self.poses.try_recv() {
             match p {
-                Ok(v) if v.x.is_finite() && v.z.is_finite() => {
+                Ok((v, q)) if v.x.is_finite() && v.z.is_finite() => {
                     plant.robot = Some(TipPosition {
                         t_s: self.now(),
                         x_um: v.x * 1000.0,
                         z_um: self.hw.robot.z_sign * v.z * 1000.0,
-                    })
+                    });
+                    if let Some(a) =
+                        io::tool_axis(&q, self.hw.robot.needle_axis, self.hw.robot.z_sign)
+                    {
+                        self.tool_axis = Some(a);
+                    }
                 }
                 Ok(_) => counts
                     .problems
@@ -565,13 +996,12 @@ impl NodeLoop<'_> {
         &mut self,
         done: Done,
         t: f64,
-        driver: &mut Driver,
         worker: &mut PerceptionWorker,
         obs: &mut dyn LoopObserver,
     ) -> Result<(), NodeError> {
         match done {
             Done::Bscan { seq, b, sample } => {
-                if let Some(sample) = sample? {
+                if let (Some(sample), Some(driver)) = (sample?, self.driver()) {
                     driver.push_bscan(BscanArrival {
                         at_s: t,
                         seq,
@@ -587,16 +1017,18 @@ impl NodeLoop<'_> {
                     obs.scan(0, &d.scan)?;
                 }
                 let measurement = d.result?;
-                driver.push_scan(ScanArrival {
-                    at_s: t,
-                    measured: MeasuredScan {
-                        measurement,
-                        tampered: false,
-                    },
-                    t_start_s: d.scan.t_start_s,
-                    t_end_s: d.scan.t_end_s,
-                    received_s: d.arrived_s,
-                });
+                if let Some(driver) = self.driver() {
+                    driver.push_scan(ScanArrival {
+                        at_s: t,
+                        measured: MeasuredScan {
+                            measurement,
+                            tampered: false,
+                        },
+                        t_start_s: d.scan.t_start_s,
+                        t_end_s: d.scan.t_end_s,
+                        received_s: d.arrived_s,
+                    });
+                }
                 worker.recycle(d.scan);
             }
         }

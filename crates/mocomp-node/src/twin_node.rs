@@ -44,6 +44,8 @@ pub struct TwinNodeSettings {
     /// reference of the ground-truth errors. Not heard (another node): the
     /// arrival of the first non-zero command.
     pub engaged_topic: String,
+    /// The pump trigger the twin's syringe pump obeys (`std_msgs/Bool`).
+    pub pump_topic: String,
 }
 
 impl TwinNodeSettings {
@@ -92,6 +94,8 @@ fn distance_at(recent: &VecDeque<(f64, f64)>, t: f64) -> f64 {
 /// The twin's side of the run: what it heard, and the truth it saw.
 struct TwinRun<'a> {
     s: &'a TwinNodeSettings,
+    /// The config's injection length (s; 0 for a hold task).
+    inject_len_s: f64,
     who: String,
     twin: Twin,
     recorder: Option<Recorder>,
@@ -113,6 +117,23 @@ struct TwinRun<'a> {
     last_nonzero_s: f64,
     next_pose_s: f64,
     next_sample_s: f64,
+    pump: Pump,
+}
+
+/// The twin's syringe pump and what the injection did.
+#[derive(Debug, Default)]
+struct Pump {
+    on: bool,
+    /// Pumped time counted up to here (twin time, s).
+    since_s: f64,
+    /// Time pumped so far (s).
+    pumped_s: f64,
+    /// The tip's relative depth while pumping: least and most.
+    min_depth: f64,
+    max_depth: f64,
+    vitreous: bool,
+    rpe: bool,
+    started_at_s: Option<f64>,
 }
 
 /// The twin-node's topics.
@@ -121,6 +142,7 @@ struct TwinTopics {
     pose: PoseOut,
     vel: VelocityIn,
     engaged_in: Subscriber<Float64>,
+    pump_in: Subscriber<mocomp_ros::msg::Bool>,
 }
 
 /// Runs the twin of `cfg` (its eye, motion and twin settings) as an OCT
@@ -162,6 +184,7 @@ pub fn run_twin_node(cfg: &ExperimentConfig, s: &TwinNodeSettings) -> Result<(),
             VelocityIn::Authors(rn.subscribe(&s.ros.velocity_topic(), 256)?)
         },
         engaged_in: rn.subscribe(&s.engaged_topic, 4)?,
+        pump_in: rn.subscribe(&s.pump_topic, 16)?,
     };
     let mut recorder = match &s.record {
         Some(path) => Some(Recorder::create(
@@ -187,8 +210,17 @@ pub fn run_twin_node(cfg: &ExperimentConfig, s: &TwinNodeSettings) -> Result<(),
         s.ros.pose_topic(),
         s.ros.velocity_topic()
     );
+    let inject_len_s = match &cfg.task {
+        mocomp_experiment::TaskConfig::Injection {
+            volume_ml,
+            rate_ml_per_min,
+            ..
+        } => 60.0 * volume_ml / rate_ml_per_min,
+        mocomp_experiment::TaskConfig::HoldDistance { .. } => 0.0,
+    };
     let mut run = TwinRun {
         s,
+        inject_len_s,
         who,
         twin,
         recorder,
@@ -205,6 +237,11 @@ pub fn run_twin_node(cfg: &ExperimentConfig, s: &TwinNodeSettings) -> Result<(),
         last_nonzero_s: f64::NEG_INFINITY,
         next_pose_s: 0.0,
         next_sample_s: 0.0,
+        pump: Pump {
+            min_depth: f64::INFINITY,
+            max_depth: f64::NEG_INFINITY,
+            ..Pump::default()
+        },
     };
     let result = run.run(&mut topics, &rn);
     let finished = run.recorder.take().map(|r| r.finish());
@@ -240,6 +277,7 @@ impl TwinRun<'_> {
                 }
             }
             self.read_engagement(&topics.engaged_in, t0);
+            self.run_pump(&topics.pump_in, t);
             self.read_commands(&topics.vel, t)?;
             self.watchdog(t)?;
             if self.twin.poll_scan(t, &mut scan)? {
@@ -253,6 +291,69 @@ impl TwinRun<'_> {
             self.sample_truth(t)?;
             std::thread::sleep(Duration::from_millis(1));
         }
+    }
+
+    /// The pump: on and off as triggered; while on, where the tip is.
+    fn run_pump(&mut self, pump_in: &Subscriber<mocomp_ros::msg::Bool>, t: f64) {
+        while let Some(m) = pump_in.try_recv() {
+            match m {
+                Ok(b) if b.data != self.pump.on => {
+                    let p = &mut self.pump;
+                    if b.data {
+                        p.since_s = t;
+                        p.started_at_s.get_or_insert(t);
+                    }
+                    p.on = b.data;
+                    log::info!(
+                        "{}: pump {} at {t:.2} s",
+                        self.who,
+                        if b.data { "on" } else { "off" }
+                    );
+                }
+                Ok(_) => {}
+                Err(e) => {
+                    self.problems
+                        .report(&self.who, "undecodable pump trigger", &e.to_string())
+                }
+            }
+        }
+        if self.pump.on {
+            let d = self.twin.truth().relative_depth();
+            let p = &mut self.pump;
+            p.pumped_s += t - p.since_s;
+            p.since_s = t;
+            p.min_depth = p.min_depth.min(d);
+            p.max_depth = p.max_depth.max(d);
+            p.vitreous |= d < 0.0;
+            p.rpe |= d > 1.0;
+        }
+    }
+
+    /// The injection's outcome as the in-process runner judges it: a bleb
+    /// when the whole volume went in between the ILM and the RPE.
+    fn injection(&self) -> serde_json::Value {
+        let p = &self.pump;
+        let Some(start) = p.started_at_s else {
+            return serde_json::Value::Null;
+        };
+        let pumped_s = p.pumped_s;
+        let outcome = if p.rpe {
+            "rpe_violation"
+        } else if p.vitreous {
+            "vitreous"
+        } else if pumped_s + 1e-6 >= self.inject_len_s - 0.05 {
+            "bleb"
+        } else {
+            "incomplete"
+        };
+        serde_json::json!({
+            "outcome": outcome,
+            "started_at_s": start,
+            "pumped_s": pumped_s,
+            "expected_s": self.inject_len_s,
+            "min_relative_depth": p.min_depth,
+            "max_relative_depth": p.max_depth,
+        })
     }
 
     fn read_engagement(&mut self, engaged_in: &Subscriber<Float64>, t0: f64) {
@@ -339,6 +440,7 @@ impl TwinRun<'_> {
                         y: 0.0,
                         z: self.s.z_sign * p.z_um / 1000.0,
                     },
+                    io::orientation_for(self.twin.tool_axis(), self.s.z_sign),
                     t0 + p.t_s,
                 );
             }
@@ -424,6 +526,7 @@ impl TwinRun<'_> {
             "max_abs_error_um": max_abs,
             "rms_error_um": rms,
             "stopped_by_watchdog": self.stopped_by_watchdog,
+            "injection": self.injection(),
             "problems": self.problems.counts,
         });
         let text = serde_json::to_string_pretty(&stats).unwrap_or_default() + "\n";

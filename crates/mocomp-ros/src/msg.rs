@@ -421,6 +421,24 @@ impl RosMessage for Float64 {
     }
 }
 
+/// `std_msgs/Bool`.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct Bool {
+    pub data: bool,
+}
+
+impl RosMessage for Bool {
+    const TYPE: &'static str = "std_msgs/Bool";
+    const MD5: &'static str = "8b94c1b53db61fb6aed406028ad6332a";
+    const DEFINITION: &'static str = "bool data\n";
+    fn encode(&self, out: &mut Vec<u8>) {
+        out.push(self.data as u8)
+    }
+    fn decode(r: &mut Reader<'_>) -> Result<Self, RosError> {
+        Ok(Bool { data: r.u8()? != 0 })
+    }
+}
+
 /// `std_msgs/String`.
 #[derive(Debug, Clone, PartialEq, Default)]
 pub struct RosString {

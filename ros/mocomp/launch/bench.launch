@@ -18,7 +18,7 @@
   <arg name="node_args" default=""/>
   <group ns="$(arg ns)">
     <node pkg="mocomp" type="mocomp_twin_node" name="twin" output="screen"
-          args="$(arg experiment) --seed $(arg seed) --z-sign $(arg z_sign) --engaged-topic mocomp/engaged_stamp_s $(arg twin_args)">
+          args="$(arg experiment) --seed $(arg seed) --z-sign $(arg z_sign) --engaged-topic mocomp/engaged_stamp_s --pump-topic mocomp/pump $(arg twin_args)">
       <remap from="oct_b_scan" to="oct/b_scan"/>
     </node>
     <node pkg="mocomp" type="mocomp_node" name="mocomp" output="screen"
