@@ -18,7 +18,7 @@ use mocomp_loop::{
     Perception, Phase, Plant, ScanArrival, Slot, TrialStart,
 };
 use mocomp_perception::Segmenter;
-use mocomp_record::{Recorder, RunInfo};
+use mocomp_record::{RecordOptions, Recorder, RunInfo};
 use mocomp_ros::msg::{Float64, Image, RosString};
 use mocomp_ros::{Node, Publisher, Subscriber};
 use std::collections::BTreeMap;
@@ -214,12 +214,19 @@ pub fn run_node(
             rn.resolve(&hw.ros.velocity_topic()),
         ],
     )?;
+    // Node time is ROS time less this origin; the recording's message
+    // times are ROS time (Foxglove lines them up with other bags).
+    let t0 = io::wall_s();
     let mut recorder = match record {
-        Some(path) => Some(Recorder::create(
+        Some(path) => Some(Recorder::create_with(
             path,
             &RunInfo {
                 source: "node".into(),
                 config_toml: cfg.to_toml(),
+            },
+            &RecordOptions {
+                time_origin_ns: (t0 * 1e9) as u64,
+                ..RecordOptions::default()
             },
         )?),
         None => None,
@@ -262,7 +269,7 @@ pub fn run_node(
         base: cfg,
         node: &rn,
         who: &who,
-        t0: io::wall_s(),
+        t0,
         stream,
         framer: mocomp_loop::Framer::new(hw.framer(stream)),
         images: &images,
