@@ -384,18 +384,56 @@ fn install_panic_hook() {
     });
 }
 
+/// The XML-RPC element names, kept in outcome classes.
+const XML_RPC_TAGS: &[&str] = &[
+    "methodCall",
+    "methodName",
+    "methodResponse",
+    "params",
+    "param",
+    "fault",
+    "value",
+    "array",
+    "data",
+    "struct",
+    "member",
+    "name",
+    "i4",
+    "int",
+    "i8",
+    "boolean",
+    "double",
+    "string",
+    "nil",
+];
+
 /// An outcome class from an error message: numbers become `#`, text in
-/// backticks, quotes or parentheses becomes `…`, cut to 64 characters.
+/// backticks, quotes or parentheses becomes `…`, so does a tag that is not
+/// XML-RPC's; cut to 64 characters.
 pub fn class_of(msg: &str) -> String {
     let mut out = String::new();
     let mut quoted: Option<char> = None;
+    let mut tag = String::new();
     let mut last_digit = false;
     for c in msg.chars() {
         if let Some(q) = quoted {
             if c == q {
                 quoted = None;
+                if q == '>' {
+                    // Tag names the parser asks for stay; a peer's are blanked.
+                    let known = XML_RPC_TAGS.contains(&tag.trim_start_matches('/'));
+                    out.push_str(if known { &tag } else { "…" });
+                }
                 out.push(c);
+            } else if q == '>' && tag.len() < 32 {
+                tag.push(c);
             }
+            continue;
+        }
+        if c == '<' {
+            quoted = Some('>');
+            tag.clear();
+            out.push(c);
             continue;
         }
         if c == '`' || c == '"' || c == '(' {
@@ -581,6 +619,21 @@ pub fn temp_path(stem: &str, ext: &str) -> PathBuf {
         "mocomp-fuzz-{}-{id}-{stem}.{ext}",
         std::process::id()
     ))
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn classes_blank_what_a_peer_chose() {
+        assert_eq!(
+            super::class_of("expected <value>, found <valuf>"),
+            "expected <value>, found <…>"
+        );
+        assert_eq!(
+            super::class_of("bad int `12x` at 345 (here)"),
+            "bad int `…` at # (…)"
+        );
+    }
 }
 
 /// Writes a report line set (for the binary and the tests).
