@@ -192,6 +192,11 @@ enum Cmd {
         /// truth) to this MCAP file, for viewers and `mocomp replay`.
         #[arg(long)]
         record: Option<PathBuf>,
+        /// Which B-scans the recording stores: all (replay re-segments them;
+        /// ~2 GB a minute), one-per-scan (the middle B-scan of each B5-scan,
+        /// for viewing) or none; replay reproduces the commands with each.
+        #[arg(long, value_enum, default_value_t = BscansArg::All, requires = "record")]
+        record_bscans: BscansArg,
     },
     /// Re-run the pipeline offline on a recording's scans and timestamps and
     /// compare its commands with the recorded ones.
@@ -403,6 +408,7 @@ fn dispatch(cli: Cli, ros: mocomp_ros::RosArgs) -> Result<()> {
             print_config,
             quiet,
             record,
+            record_bscans,
         } => {
             let mut cfg = exp.load()?;
             if let Some(c) = controller {
@@ -413,7 +419,7 @@ fn dispatch(cli: Cli, ros: mocomp_ros::RosArgs) -> Result<()> {
                 print!("{}", cfg.to_toml());
                 return Ok(());
             }
-            run_and_write(&cfg, &out, quiet, record.as_deref())
+            run_and_write(&cfg, &out, quiet, record.as_deref(), record_bscans.into())
         }
         Cmd::Replay {
             file,
@@ -558,6 +564,24 @@ fn report(
 }
 
 /// The segmenter `opts` selects, starting from `current` (the config's).
+/// `--record-bscans`: which B-scans a recording stores.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
+pub(crate) enum BscansArg {
+    All,
+    OnePerScan,
+    None,
+}
+
+impl From<BscansArg> for mocomp_record::BscanPolicy {
+    fn from(a: BscansArg) -> Self {
+        match a {
+            BscansArg::All => mocomp_record::BscanPolicy::All,
+            BscansArg::OnePerScan => mocomp_record::BscanPolicy::OnePerScan,
+            BscansArg::None => mocomp_record::BscanPolicy::None,
+        }
+    }
+}
+
 pub(crate) fn segmenter_config(
     opts: &SegOpts,
     current: SegmenterConfig,
@@ -678,6 +702,7 @@ fn run_and_write(
     out: &Path,
     quiet: bool,
     record: Option<&Path>,
+    record_bscans: mocomp_record::BscanPolicy,
 ) -> Result<()> {
     std::fs::create_dir_all(out)
         .with_context(|| format!("cannot create output folder {}", out.display()))?;
@@ -685,11 +710,15 @@ fn run_and_write(
     let t0 = Instant::now();
     let mut recorder = match record {
         Some(p) => Some(
-            mocomp_record::Recorder::create(
+            mocomp_record::Recorder::create_with(
                 p,
                 &mocomp_record::RunInfo {
                     source: "twin".into(),
                     config_toml: cfg.to_toml(),
+                },
+                &mocomp_record::RecordOptions {
+                    bscans: record_bscans,
+                    ..mocomp_record::RecordOptions::default()
                 },
             )
             .map_err(user)?,

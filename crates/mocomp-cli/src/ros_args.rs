@@ -5,7 +5,7 @@
 //! line's `_name:=value`, then the flags. ROS arguments (`__name:=`,
 //! `from:=to`, ...) are split off in `main` before the flags are parsed.
 
-use crate::{load_experiment, segmenters, set_controller, user, CtrlArg, SegOpts};
+use crate::{load_experiment, segmenters, set_controller, user, BscansArg, CtrlArg, SegOpts};
 use anyhow::Result;
 use clap::Args;
 use mocomp_node::{NodeConfig, NodeError, RosLink, TwinNodeSettings};
@@ -128,6 +128,11 @@ pub struct NodeArgs {
     /// Record everything to this MCAP file.
     #[arg(long)]
     record: Option<PathBuf>,
+    /// Which B-scans the recording stores: all, one-per-scan (the middle
+    /// B-scan of each B5-scan) or none; replay reproduces the commands with
+    /// each, but re-segments only with all.
+    #[arg(long, value_enum, default_value_t = BscansArg::All, requires = "record")]
+    record_bscans: BscansArg,
     /// Write the node's statistics (latency, counts) as JSON here on exit.
     #[arg(long)]
     stats: Option<PathBuf>,
@@ -220,6 +225,7 @@ pub fn node(a: &NodeArgs, ros: RosArgs) -> Result<()> {
         &cfg,
         segmenter,
         a.record.as_deref(),
+        a.record_bscans.into(),
         a.stats.as_deref(),
     )
     .map_err(node_err)
@@ -257,6 +263,10 @@ pub struct TwinNodeArgs {
     /// Record the published scans, the commands received and the truth.
     #[arg(long)]
     record: Option<PathBuf>,
+    /// Which published B-scans the recording stores: all, one-per-scan (the
+    /// middle B-scan of each B5-scan) or none.
+    #[arg(long, value_enum, default_value_t = BscansArg::All, requires = "record")]
+    record_bscans: BscansArg,
     /// Write the twin's ground-truth figures as JSON here on exit.
     #[arg(long)]
     stats: Option<PathBuf>,
@@ -289,6 +299,7 @@ pub fn twin_node(a: &TwinNodeArgs, args: RosArgs) -> Result<()> {
         pose_stop_after_s: a.pose_stop_after,
         command_timeout_s: a.command_timeout,
         record: a.record.clone(),
+        record_bscans: a.record_bscans.into(),
         stats: a.stats.clone(),
         engaged_topic: a.engaged_topic.clone(),
         pump_topic: a.pump_topic.clone(),

@@ -1,5 +1,6 @@
-//! `run --record` then `replay`: identical commands; a recording cut short
-//! (a killed process) still opens and replays up to its last chunk.
+//! `run --record` then `replay`: identical commands, also from a recording
+//! without its B-scans (`--record-bscans`); a recording cut short (a killed
+//! process) still opens and replays up to its last chunk.
 
 mod common;
 
@@ -162,6 +163,78 @@ fn a_killed_recording_still_replays_up_to_its_last_chunk() {
     );
     assert!(s.contains("(100.0%)"), "{s}");
     std::fs::remove_file(&rec).unwrap();
+}
+
+#[test]
+fn a_recording_without_bscans_replays_its_commands_and_says_what_it_could_not_resegment() {
+    let d = tmp("record_bscans");
+    let cfg = d.join("short.toml");
+    std::fs::write(&cfg, config("predictive", 1.5)).unwrap();
+    let mut sizes = Vec::new();
+    for policy in ["all", "one-per-scan", "none"] {
+        let rec = d.join(format!("{policy}.mcap"));
+        let o = mocomp(&[
+            "run",
+            cfg.to_str().unwrap(),
+            "--quiet",
+            "--out",
+            d.join(policy).to_str().unwrap(),
+            "--record",
+            rec.to_str().unwrap(),
+            "--record-bscans",
+            policy,
+        ]);
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        sizes.push(std::fs::metadata(&rec).unwrap().len());
+        let report = d.join(format!("{policy}.json"));
+        let o = mocomp(&[
+            "replay",
+            rec.to_str().unwrap(),
+            "--out",
+            report.to_str().unwrap(),
+        ]);
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        let s = stdout(&o);
+        assert!(s.contains("(100.0%)"), "{policy}: {s}");
+        assert!(s.contains(&format!("B-scans recorded: {policy}")), "{s}");
+        let r: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(&report).unwrap()).unwrap();
+        let scans = r["report"]["scans"].as_u64().unwrap();
+        let reused = r["report"]["measurements_reused"].as_u64().unwrap();
+        assert_eq!(r["bscans"].as_str(), Some(policy));
+        if policy == "all" {
+            assert_eq!(reused, 0, "{r}");
+            continue;
+        }
+        assert!(scans >= 15 && reused == scans, "{r}");
+        assert!(s.contains("recorded measurement was reused"), "{s}");
+        // Another segmenter: the same commands (nothing to re-segment), and
+        // the scans it could not re-segment counted.
+        let o = mocomp(&[
+            "replay",
+            rec.to_str().unwrap(),
+            "--segmenter",
+            "oracle",
+            "--out",
+            report.to_str().unwrap(),
+        ]);
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        let s = stdout(&o);
+        assert!(
+            s.contains(&format!(
+                "{scans} scans could not be re-segmented with the oracle segmenter"
+            )),
+            "{s}"
+        );
+        assert!(s.contains("(100.0%)"), "{s}");
+        let r: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(&report).unwrap()).unwrap();
+        assert_eq!(r["not_resegmented"].as_u64(), Some(scans), "{r}");
+    }
+    assert!(sizes[2] < sizes[1] && sizes[1] * 3 < sizes[0], "{sizes:?}");
+    // The policy without a recording is a usage error.
+    let o = mocomp(&["run", "paper-fig4a", "--record-bscans", "none"]);
+    assert_eq!(o.status.code(), Some(2));
 }
 
 #[test]

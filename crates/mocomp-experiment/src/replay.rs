@@ -1,7 +1,11 @@
 //! Replay: the loop's third adapter. The recorded scans and loop calls go
 //! through a fresh pipeline and [`Driver`] (possibly with another segmenter
 //! or controller) and its commands are compared with the recorded ones.
-//! With the recorded settings the commands are reproduced exactly.
+//! With the recorded settings the commands are reproduced exactly. Scans
+//! recorded without their B-scans (a recording that kept one or none per
+//! B5-scan) and scans the fault injector tampered with reuse their recorded
+//! measurement, so their commands are reproduced exactly too, with any
+//! segmenter: those scans are not segmented again.
 
 use crate::config::ExperimentConfig;
 use crate::setup::{make_insertion, trial_controller, SegmenterFactory};
@@ -56,6 +60,10 @@ pub struct ReplayReport {
     pub measurements_differing: usize,
     /// Tampered (fault-injected) scans, whose recorded measurement was reused.
     pub tampered_reused: usize,
+    /// Scans recorded without all their B-scans (the recording's B-scan
+    /// policy kept one or none), whose recorded measurement was reused:
+    /// they were not segmented again, with whatever segmenter replay ran.
+    pub measurements_reused: usize,
     /// B-scan samples streamed ahead of their B5-scan, replayed as recorded
     /// (the B5-scan itself is recorded, and re-measured, only when whole).
     pub bscans_reused: usize,
@@ -70,8 +78,9 @@ struct TrialState {
     perception: Perception,
     driver: Driver,
     /// Measurements of scans not yet handed to the loop (FIFO, as the
-    /// runner's pipeline stage).
-    measured: VecDeque<ScanMeasurement>,
+    /// runner's pipeline stage); `None`: recorded without its images, the
+    /// recorded measurement is used.
+    measured: VecDeque<Option<ScanMeasurement>>,
 }
 
 /// Feeds recorded items through a fresh pipeline.
@@ -134,7 +143,17 @@ impl<'a> Replayer<'a> {
             .map_err(|e| ExperimentError::Recording(format!("recorded scan {}: {e}", scan.seq)))?;
         let st = self.state(trial)?;
         let m = st.perception.measure(scan, &mut |_| false)?;
-        st.measured.push_back(m.measurement);
+        st.measured.push_back(Some(m.measurement));
+        self.report.scans += 1;
+        Ok(())
+    }
+
+    /// A recorded B5-scan whose B-scans were not all recorded entered the
+    /// pipeline: it cannot be measured again, so the measurement recorded
+    /// with its loop call is used. (A recording keeps one policy, so the
+    /// needle fit's random draws never mix measured and reused scans.)
+    pub fn scan_without_images(&mut self, trial: usize) -> Result<(), ExperimentError> {
+        self.state(trial)?.measured.push_back(None);
         self.report.scans += 1;
         Ok(())
     }
@@ -193,14 +212,16 @@ impl<'a> Replayer<'a> {
                 ..
             } => {
                 let st = self.state(*trial)?;
-                let mut m = st.measured.pop_front().ok_or_else(|| {
+                let measured = st.measured.pop_front().ok_or_else(|| {
                     ExperimentError::Recording(format!(
                         "scan {seq} reached the controller but was never recorded"
                     ))
                 })?;
-                if *tampered {
-                    m = **measurement;
-                }
+                let reused = measured.is_none();
+                let m = match measured {
+                    Some(m) if !*tampered => m,
+                    _ => **measurement,
+                };
                 let differs = m.ilm_median_um != measurement.ilm_median_um;
                 let arrival = ScanArrival {
                     at_s: *t_s,
@@ -214,6 +235,7 @@ impl<'a> Replayer<'a> {
                 };
                 st.driver.scan(*t_s, &arrival, *robot, &mut plant, obs)?;
                 self.report.tampered_reused += *tampered as usize;
+                self.report.measurements_reused += reused as usize;
                 self.report.measurements_differing += differs as usize;
                 self.compare(*t_s, Some(*command), plant.sent);
             }

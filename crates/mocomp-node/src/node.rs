@@ -177,6 +177,7 @@ pub fn run_node(
     cfg: &ExperimentConfig,
     segmenter: Box<dyn Segmenter>,
     record: Option<&Path>,
+    record_bscans: mocomp_record::BscanPolicy,
     stats: Option<&Path>,
 ) -> Result<(), NodeError> {
     hw.validate()?;
@@ -226,6 +227,7 @@ pub fn run_node(
             },
             &RecordOptions {
                 time_origin_ns: (t0 * 1e9) as u64,
+                bscans: record_bscans,
                 ..RecordOptions::default()
             },
         )?),

@@ -38,6 +38,8 @@ pub struct TwinNodeSettings {
     pub command_timeout_s: f64,
     /// Record the published scans, the commands received and the truth.
     pub record: Option<PathBuf>,
+    /// Which published B-scans the recording stores.
+    pub record_bscans: mocomp_record::BscanPolicy,
     /// Write the twin's ground-truth figures as JSON here on exit.
     pub stats: Option<PathBuf>,
     /// Where the node announces its engagement instant (ROS time, s): the
@@ -187,11 +189,15 @@ pub fn run_twin_node(cfg: &ExperimentConfig, s: &TwinNodeSettings) -> Result<(),
         pump_in: rn.subscribe(&s.pump_topic, 16)?,
     };
     let mut recorder = match &s.record {
-        Some(path) => Some(Recorder::create(
+        Some(path) => Some(Recorder::create_with(
             path,
             &RunInfo {
                 source: "twin-node".into(),
                 config_toml: cfg.to_toml(),
+            },
+            &mocomp_record::RecordOptions {
+                bscans: s.record_bscans,
+                ..mocomp_record::RecordOptions::default()
             },
         )?),
         None => None,

@@ -1,9 +1,12 @@
 //! MCAP recordings of closed-loop runs, and their reading for replay.
 //!
 //! A recording holds, in the order things happened:
-//! - `/oct_b_scan`: every B-scan that entered the pipeline (`sensor_msgs/Image`,
-//!   mono8, 1024 rows x 1000 A-scans, stamp = the B-scan's acquisition time);
-//! - `/mocomp/b5scan` (JSON): which five images form a B5-scan, its times;
+//! - `/oct_b_scan`: the B-scans that entered the pipeline (`sensor_msgs/Image`,
+//!   mono8, 1024 rows x 1000 A-scans, stamp = the B-scan's acquisition time):
+//!   all of them, the middle one of each B5-scan or none
+//!   ([`BscanPolicy`]);
+//! - `/mocomp/b5scan` (JSON): which five images form a B5-scan, its times,
+//!   which of them were recorded (`images`);
 //! - `/mocomp/loop` (JSON): every call of the command loop (trial starts,
 //!   engagement, processed scans with their measurement, ticks, phase ends,
 //!   supervisor interventions), with the robot reading it got and the
@@ -32,9 +35,13 @@
 //! without the origin (what replay reads).
 //!
 //! Storage: chunks are zstd-compressed (level 1 by default,
-//! [`RecordOptions`]); B-scans stay raw mono8 inside them, lossless, because
-//! replay segments them again. Crash safety: the chunk is closed,
-//! compressed and flushed to the OS after every B5-scan, so a killed process
+//! [`RecordOptions`]); the B-scans recorded stay raw mono8 inside them,
+//! lossless, because replay segments them again. Speckle leaves ~6 bits per
+//! pixel to a lossless coder (~2 GB a minute), so [`BscanPolicy`] chooses
+//! which B-scans are stored: all (the default; replay re-measures every
+//! scan), the middle one of each B5-scan (for viewing) or none. A B5-scan
+//! recorded without all its images replays with its recorded measurement.
+//! Crash safety: the chunk is closed, compressed and flushed to the OS after every B5-scan, so a killed process
 //! loses at most the scan in flight; [`open`] reads a cut file up to its last
 //! complete chunk and says so.
 
@@ -90,6 +97,10 @@ struct B5Record {
     t_start_s: f64,
     t_end_s: f64,
     t_bscan_s: Vec<f64>,
+    /// The B-scans recorded (indices into `t_bscan_s`); absent: all of them
+    /// (recordings from before the B-scan policy).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    images: Option<Vec<usize>>,
 }
 
 /// A compact per-scan summary for viewers.
@@ -118,10 +129,64 @@ pub enum Compression {
     },
 }
 
+/// Which B-scans a recording stores (on `/oct_b_scan`). The B5-scan records
+/// on `/mocomp/b5scan` list the ones kept (`images`); the metadata says the
+/// policy (`bscans`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum BscanPolicy {
+    /// Every B-scan, lossless: replay measures every scan again (with the
+    /// recorded or another segmenter). ~2 GB per minute of predictive run.
+    #[default]
+    All,
+    /// Only the middle B-scan of each B5-scan, lossless, for viewing: replay
+    /// reuses the recorded measurements (commands still bit-identical) and
+    /// cannot re-segment.
+    OnePerScan,
+    /// No images: replay as for `OnePerScan`.
+    None,
+}
+
+impl BscanPolicy {
+    /// Every policy.
+    pub const ALL: [BscanPolicy; 3] =
+        [BscanPolicy::All, BscanPolicy::OnePerScan, BscanPolicy::None];
+
+    /// Its name in the metadata and on the command line.
+    pub fn name(self) -> &'static str {
+        match self {
+            BscanPolicy::All => "all",
+            BscanPolicy::OnePerScan => "one-per-scan",
+            BscanPolicy::None => "none",
+        }
+    }
+
+    /// The policy of a name ([`BscanPolicy::name`]).
+    pub fn from_name(s: &str) -> Option<BscanPolicy> {
+        Self::ALL.into_iter().find(|p| p.name() == s)
+    }
+
+    /// The indices of the B-scans kept of a B5-scan of `n`.
+    pub fn kept(self, n: usize) -> std::ops::Range<usize> {
+        match self {
+            BscanPolicy::All => 0..n,
+            BscanPolicy::OnePerScan if n > 0 => n / 2..n / 2 + 1,
+            BscanPolicy::OnePerScan | BscanPolicy::None => 0..0,
+        }
+    }
+}
+
+impl std::fmt::Display for BscanPolicy {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
 /// How a recording is written.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct RecordOptions {
     pub compression: Compression,
+    /// Which B-scans are stored.
+    pub bscans: BscanPolicy,
     /// zstd worker threads (0: compress on the calling thread).
     pub threads: u32,
     /// Added to every message time (ns): 0 for a twin (simulated time from
@@ -130,10 +195,11 @@ pub struct RecordOptions {
 }
 
 impl Default for RecordOptions {
-    /// zstd level 1 on the calling thread, time origin 0.
+    /// zstd level 1 on the calling thread, every B-scan, time origin 0.
     fn default() -> Self {
         RecordOptions {
             compression: Compression::Zstd { level: 1 },
+            bscans: BscanPolicy::All,
             threads: 0,
             time_origin_ns: 0,
         }
@@ -159,6 +225,7 @@ pub struct Recorder {
     seq: u32,
     buf: Vec<u8>,
     row_major: Vec<u8>,
+    bscans: BscanPolicy,
     /// Added to every message time (ns).
     origin_ns: u64,
     /// A trial start waiting for the next message's time (its own event has
@@ -218,6 +285,7 @@ impl Recorder {
             "time_origin_ns".to_string(),
             opts.time_origin_ns.to_string(),
         );
+        md.insert("bscans".to_string(), opts.bscans.name().to_string());
         w.write_metadata(&Metadata {
             name: "mocomp".into(),
             metadata: md,
@@ -261,6 +329,7 @@ impl Recorder {
             seq: 0,
             buf: Vec::new(),
             row_major: Vec::new(),
+            bscans: opts.bscans,
             origin_ns: opts.time_origin_ns,
             pending_trial: None,
             last_ns: opts.time_origin_ns,
@@ -318,10 +387,13 @@ impl Recorder {
         self.write(channel, t_s, &data)
     }
 
-    /// Records one B5-scan (five images and their grouping), then closes the
-    /// chunk so that everything so far survives a crash.
+    /// Records one B5-scan (its grouping and the images the
+    /// [`BscanPolicy`] keeps), then closes the chunk so that everything so
+    /// far survives a crash.
     pub fn record_scan(&mut self, trial: usize, scan: &B5Scan) -> Result<(), RecordError> {
-        for (b, img) in scan.bscans.iter().enumerate() {
+        let kept = self.bscans.kept(scan.bscans.len());
+        for b in kept.clone() {
+            let img = &scan.bscans[b];
             let t = scan.t_bscan_s.get(b).copied().unwrap_or(scan.t_start_s);
             img.to_row_major(&mut self.row_major);
             let mut msg = Image::mono8(
@@ -347,6 +419,7 @@ impl Recorder {
             t_start_s: scan.t_start_s,
             t_end_s: scan.t_end_s,
             t_bscan_s: scan.t_bscan_s.clone(),
+            images: Some(kept.collect()),
         };
         self.write_json(self.ch.b5, scan.t_end_s, &rec)?;
         self.flush()
@@ -531,9 +604,34 @@ impl LoopObserver for Recorder {
 #[derive(Debug, Clone)]
 pub enum Item {
     TrialStart(TrialStart),
-    /// A complete B5-scan (`trial`, scan).
-    Scan(usize, Box<B5Scan>),
+    /// A B5-scan (`trial`, scan) with the images recorded of it.
+    Scan(usize, Box<RecordedScan>),
     Event(LoopEvent),
+}
+
+/// A B5-scan as recorded: its times and the B-scans the recording's
+/// [`BscanPolicy`] kept.
+#[derive(Debug, Clone)]
+pub struct RecordedScan {
+    /// The B5-scan; its `bscans` are the recorded ones only (all of them
+    /// under [`BscanPolicy::All`]), in the order of `images`. `t_bscan_s`
+    /// has every B-scan's time.
+    pub scan: B5Scan,
+    /// Which B-scans `scan.bscans` are (indices into `scan.t_bscan_s`).
+    pub images: Vec<usize>,
+}
+
+impl RecordedScan {
+    /// Every B-scan was recorded: the scan can be measured again.
+    pub fn is_whole(&self) -> bool {
+        self.images.len() == self.scan.t_bscan_s.len()
+            && self.images.iter().enumerate().all(|(i, &b)| i == b)
+    }
+
+    /// The whole B5-scan, if every B-scan was recorded.
+    pub fn whole(&self) -> Option<&B5Scan> {
+        self.is_whole().then_some(&self.scan)
+    }
 }
 
 /// A recording opened for reading.
@@ -585,8 +683,8 @@ impl Recording {
         }
     }
 
-    /// The run's metadata.
-    pub fn info(&self) -> Result<RunInfo, RecordError> {
+    /// The `mocomp` metadata record.
+    fn metadata(&self) -> Result<BTreeMap<String, String>, RecordError> {
         let it = mcap::read::ChunkFlattener::new_with_options(
             &self.map,
             mcap::read::Options::IgnoreEndMagic.into(),
@@ -594,18 +692,32 @@ impl Recording {
         .map_err(|e| self.err(e.to_string()))?;
         for r in it {
             match r {
-                Ok(Record::Metadata(m)) if m.name == "mocomp" => {
-                    let get = |k: &str| m.metadata.get(k).cloned().unwrap_or_default();
-                    return Ok(RunInfo {
-                        source: get("source"),
-                        config_toml: get("config_toml"),
-                    });
-                }
+                Ok(Record::Metadata(m)) if m.name == "mocomp" => return Ok(m.metadata),
                 Ok(_) => {}
                 Err(e) => return Err(self.err(format!("no `mocomp` metadata before {e}"))),
             }
         }
         Err(self.err("no `mocomp` metadata record (not a mocomp recording?)".into()))
+    }
+
+    /// The run's metadata.
+    pub fn info(&self) -> Result<RunInfo, RecordError> {
+        let m = self.metadata()?;
+        let get = |k: &str| m.get(k).cloned().unwrap_or_default();
+        Ok(RunInfo {
+            source: get("source"),
+            config_toml: get("config_toml"),
+        })
+    }
+
+    /// Which B-scans the recording stores (metadata `bscans`; recordings
+    /// without it stored all).
+    pub fn bscan_policy(&self) -> Result<BscanPolicy, RecordError> {
+        match self.metadata()?.get("bscans") {
+            None => Ok(BscanPolicy::All),
+            Some(s) => BscanPolicy::from_name(s)
+                .ok_or_else(|| self.err(format!("unknown B-scan policy `{s}` in the metadata"))),
+        }
     }
 
     /// Reads everything in file order, handing each item to `f`. A cut file
@@ -652,11 +764,20 @@ impl Recording {
                             let b: B5Record = serde_json::from_slice(&data)
                                 .map_err(|e| self.err(format!("bad {}: {e}", topics::B5SCAN)))?;
                             let n = b.t_bscan_s.len();
-                            if images.len() != n {
+                            let kept = b.images.unwrap_or_else(|| (0..n).collect());
+                            if kept.iter().any(|&i| i >= n) || kept.windows(2).any(|w| w[0] >= w[1])
+                            {
                                 return Err(self.err(format!(
-                                    "B5-scan {} has {} images, expected {n}",
+                                    "B5-scan {}: images {kept:?} are not increasing indices of its {n} B-scans",
+                                    b.seq
+                                )));
+                            }
+                            if images.len() != kept.len() {
+                                return Err(self.err(format!(
+                                    "B5-scan {} has {} images, expected {}",
                                     b.seq,
-                                    images.len()
+                                    images.len(),
+                                    kept.len()
                                 )));
                             }
                             let scan = B5Scan {
@@ -667,7 +788,10 @@ impl Recording {
                                 bscans: std::mem::take(&mut images),
                                 truth: None,
                             };
-                            f(Item::Scan(b.trial, Box::new(scan)))?;
+                            f(Item::Scan(
+                                b.trial,
+                                Box::new(RecordedScan { scan, images: kept }),
+                            ))?;
                         }
                         Some(topics::LOOP) => {
                             if let Ok(e) = serde_json::from_slice::<LoopEvent>(&data) {

@@ -75,14 +75,15 @@ macro_rules! scan_measurement {
     };
 }
 
-/// `/mocomp/b5scan`: which five images form a B5-scan.
+/// `/mocomp/b5scan`: which five images form a B5-scan, which were recorded.
 pub const B5SCAN: &str = concat!(
     r#"{"title":"mocomp/B5Scan","type":"object","additionalProperties":false,"properties":{"#,
     r#""trial":{"type":"integer"},"seq":{"type":"integer"},"t_start_s":"#,
     num!("s"),
     r#","t_end_s":"#,
     num!("s"),
-    r#","t_bscan_s":{"type":"array","description":"acquisition time of each B-scan, s","items":{"type":["number","null"]}}"#,
+    r#","t_bscan_s":{"type":"array","description":"acquisition time of each B-scan, s","items":{"type":["number","null"]}},"#,
+    r#""images":{"type":"array","description":"which B-scans (indices into t_bscan_s) were recorded on /oct_b_scan, in order: all five, the middle one or none (the recording's B-scan policy)","items":{"type":"integer"}}"#,
     r#"}}"#
 );
 

@@ -1,11 +1,16 @@
 //! A short twin run recorded: every JSON message fits its channel's schema,
 //! times are the run's clock plus the origin, chunks are zstd-compressed, a
 //! cut file reads its complete chunks back bit-identical, and the Python
-//! `mcap` reader decodes the JSON channels by field name.
+//! `mcap` reader decodes the JSON channels by field name; each B-scan policy
+//! stores the images it says, and a recording without them replays to the
+//! recorded commands bit for bit.
 
 use mcap::records::Record;
 use mocomp_experiment::{BuiltinSegmenters, ExperimentConfig, LoopEvent, LoopObserver};
-use mocomp_record::{schema, Compression, Item, RecordOptions, Recorder, RunInfo};
+use mocomp_experiment::{ReplayReport, Replayer, SegmenterConfig};
+use mocomp_record::{
+    schema, topics, BscanPolicy, Compression, Item, RecordOptions, Recorder, RunInfo,
+};
 use serde_json::Value;
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -211,6 +216,7 @@ fn scans(path: &Path) -> (Vec<ScanPixels>, mocomp_record::ReadEnd) {
     let end = rec
         .read(&mut |item| {
             if let Item::Scan(_, s) = item {
+                let s = s.whole().expect("every B-scan recorded");
                 let px = s
                     .bscans
                     .iter()
@@ -323,4 +329,132 @@ fn python_mcap_reads_the_json_channels_by_field_name() {
         assert!(l.split_whitespace().any(|k| k == what), "{l}");
     }
     let _ = std::fs::remove_file(&path);
+}
+
+/// Per B5-scan: its seq, the indices of the images recorded and their
+/// row-major pixels.
+type Kept = Vec<(u64, Vec<usize>, Vec<Vec<u8>>)>;
+
+fn kept(path: &Path) -> Kept {
+    let mut out = Vec::new();
+    mocomp_record::open(path)
+        .unwrap()
+        .read(&mut |item| {
+            if let Item::Scan(_, s) = item {
+                let px = s
+                    .scan
+                    .bscans
+                    .iter()
+                    .map(|b| {
+                        let mut v = Vec::new();
+                        b.to_row_major(&mut v);
+                        v
+                    })
+                    .collect();
+                out.push((s.scan.seq, s.images.clone(), px));
+            }
+            Ok(())
+        })
+        .unwrap();
+    out
+}
+
+/// Replays a recording in process, with the recorded segmenter or `seg`.
+fn replay(path: &Path, seg: Option<SegmenterConfig>) -> ReplayReport {
+    let rec = mocomp_record::open(path).unwrap();
+    let mut cfg = ExperimentConfig::from_toml(&rec.info().unwrap().config_toml).unwrap();
+    if let Some(s) = seg {
+        cfg.segmenter = s;
+    }
+    let mut rp = Replayer::new(&cfg, &BuiltinSegmenters).unwrap();
+    let end = rec
+        .read(&mut |item| {
+            let r = match item {
+                Item::TrialStart(t) => rp.trial_start(&t),
+                Item::Scan(trial, s) => match s.whole() {
+                    Some(scan) => rp.scan(trial, scan),
+                    None => rp.scan_without_images(trial),
+                },
+                Item::Event(e) => rp.event(&e),
+            };
+            r.map_err(|e| mocomp_record::RecordError::Read {
+                path: path.to_path_buf(),
+                what: e.to_string(),
+            })
+        })
+        .unwrap();
+    assert!(end.complete && end.cut.is_none());
+    rp.report
+}
+
+#[test]
+fn each_bscan_policy_stores_its_images_and_replays_to_the_recorded_commands() {
+    let mut stored: BTreeMap<&str, (Kept, u64)> = BTreeMap::new();
+    for policy in BscanPolicy::ALL {
+        let path = tmp(&format!("policy-{policy}.mcap"));
+        record(
+            &path,
+            &RecordOptions {
+                bscans: policy,
+                ..RecordOptions::default()
+            },
+        );
+        let rec = mocomp_record::open(&path).unwrap();
+        assert_eq!(rec.bscan_policy().unwrap(), policy);
+        let images = messages(&path)
+            .0
+            .iter()
+            .filter(|m| m.0 == topics::IMAGE)
+            .count();
+        let k = kept(&path);
+        assert!(k.len() >= 10, "{policy}: {} scans", k.len());
+        let per_scan = match policy {
+            BscanPolicy::All => vec![0, 1, 2, 3, 4],
+            BscanPolicy::OnePerScan => vec![2],
+            BscanPolicy::None => vec![],
+        };
+        for (seq, idx, px) in &k {
+            assert_eq!(idx, &per_scan, "{policy}: scan {seq}");
+            assert_eq!(px.len(), idx.len(), "{policy}: scan {seq}");
+        }
+        assert_eq!(images, k.len() * per_scan.len(), "{policy}: /oct_b_scan");
+
+        // Replay with the recorded settings: the commands bit for bit; the
+        // scans without images reuse their recorded measurement.
+        let r = replay(&path, None);
+        assert!(r.commands > 20, "{policy}: {r:?}");
+        assert_eq!(r.identical, r.commands, "{policy}: {r:?}");
+        assert_eq!(r.scans, k.len(), "{policy}");
+        let reused = if policy == BscanPolicy::All {
+            0
+        } else {
+            k.len()
+        };
+        assert_eq!(r.measurements_reused, reused, "{policy}: {r:?}");
+        if policy != BscanPolicy::All {
+            // Another segmenter cannot re-segment what was not recorded: the
+            // scans are counted, and the commands stay the recorded ones.
+            let o = replay(&path, Some(SegmenterConfig::Oracle { error_rate: 0.0 }));
+            assert_eq!(o.measurements_reused, k.len(), "{policy}: {o:?}");
+            assert_eq!(o.identical, o.commands, "{policy}: {o:?}");
+        }
+        let bytes = std::fs::metadata(&path).unwrap().len();
+        stored.insert(policy.name(), (k, bytes));
+        let _ = std::fs::remove_file(&path);
+    }
+    // The same run each time: one-per-scan keeps the middle B-scan of the
+    // full recording's B5-scans, and the files shrink with what they keep.
+    let (all, one, none) = (&stored["all"], &stored["one-per-scan"], &stored["none"]);
+    assert_eq!(all.0.len(), one.0.len());
+    for ((sa, _, pa), (so, _, po)) in all.0.iter().zip(&one.0) {
+        assert_eq!(sa, so);
+        assert!(pa[2] == po[0], "scan {sa}: the middle B-scan differs");
+    }
+    assert!(
+        none.1 < one.1 && one.1 * 3 < all.1,
+        "sizes: all {} one {} none {}",
+        all.1,
+        one.1,
+        none.1
+    );
 }
