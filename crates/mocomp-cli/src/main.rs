@@ -214,10 +214,14 @@ enum Cmd {
         out: Option<PathBuf>,
     },
     /// The pipeline as a ROS 1 node: B-scans and robot pose in, tip
-    /// velocities out (the authors' topics by default).
+    /// velocities and the pump trigger out (the authors' topics by
+    /// default), operator requests on ~task. Also takes ROS arguments as
+    /// rospy does: __name:=, __ns:=, __log:=, __ip:=, from:=to remappings,
+    /// _key:=value private parameters (docs/ros.md).
     Node(ros_args::NodeArgs),
-    /// The digital twin as ROS 1 nodes: an OCT publishing B-scans and a robot
-    /// taking velocity commands and publishing its pose, in real time.
+    /// The digital twin as ROS 1 nodes: an OCT publishing B-scans, a robot
+    /// taking velocity commands and publishing its pose, and a syringe
+    /// pump, in real time. Takes __name:=, __ns:=, __log:= and remappings.
     TwinNode(ros_args::TwinNodeArgs),
     /// Segment grey B-scan images (PNG, JPEG, TIFF) and write overlays and
     /// per-A-scan surface rows.

@@ -136,6 +136,10 @@ pub struct NodeArgs {
     /// Write the node's statistics (latency, counts) as JSON here on exit.
     #[arg(long)]
     stats: Option<PathBuf>,
+    /// Fault injection: panic this many seconds after the start (tests
+    /// that a panic stops the robot).
+    #[arg(long, hide = true)]
+    panic_after: Option<f64>,
 }
 
 impl NodeArgs {
@@ -176,6 +180,7 @@ impl NodeArgs {
         if self.duration.is_some() {
             hw.node.duration_s = self.duration;
         }
+        hw.node.panic_after_s = self.panic_after;
         hw.validate().map_err(user)?;
         Ok(hw)
     }

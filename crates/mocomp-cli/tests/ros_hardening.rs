@@ -193,8 +193,71 @@ fn truncating_publisher(uri: &str, topic: &str, frame_len: u32, sent: usize) {
     stop.store(true, Ordering::Relaxed);
 }
 
+/// The loop runs in real time: one of these tests at a time.
+static SERIAL: Mutex<()> = Mutex::new(());
+
+#[test]
+fn a_panic_in_the_node_stops_the_robot() {
+    let _g = SERIAL.lock().unwrap_or_else(|p| p.into_inner());
+    let Some(m) = master() else { return };
+    let uri = m.uri.clone();
+    let d = tmp("ros_panic");
+    let cfg = d.join("loop.toml");
+    std::fs::write(&cfg, CONFIG).unwrap();
+    let cfg_s = cfg.to_str().unwrap();
+    let twin_stats = d.join("twin.json");
+    let mut twin = spawn(
+        &[
+            "twin-node",
+            cfg_s,
+            "--command-timeout",
+            "0",
+            "--stats",
+            twin_stats.to_str().unwrap(),
+        ],
+        &uri,
+        &d.join("twin.log"),
+    );
+    let mut node = spawn(
+        &["node", "--config", cfg_s, "--panic-after", "8"],
+        &uri,
+        &d.join("node.log"),
+    );
+    wait_for("the node to panic", 40, || {
+        node.0.try_wait().ok().flatten().is_some()
+    });
+    let status = node.0.wait().unwrap();
+    std::thread::sleep(Duration::from_millis(500));
+    // SAFETY: a signal to our own child.
+    unsafe {
+        libc::kill(twin.0.id() as i32, libc::SIGTERM);
+    }
+    wait_for("the twin to end", 20, || {
+        twin.0.try_wait().ok().flatten().is_some()
+    });
+    let log = std::fs::read_to_string(d.join("node.log")).unwrap();
+    assert!(
+        !status.success() && log.contains("fault injection"),
+        "{status:?}\n{log}"
+    );
+    let tw: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&twin_stats).unwrap()).unwrap();
+    assert!(tw["commands_received"].as_u64().unwrap() > 100, "{tw}");
+    assert!(
+        tw["driven_s"].as_f64().unwrap_or(0.0) > 1.0,
+        "never compensated: {tw}"
+    );
+    let last = &tw["last_command_mm_per_s"];
+    assert_eq!(
+        (last[0].as_f64(), last[1].as_f64()),
+        (Some(0.0), Some(0.0)),
+        "the last command after the panic: {tw}"
+    );
+}
+
 #[test]
 fn hostile_input_never_stops_the_node_or_its_command_period() {
+    let _g = SERIAL.lock().unwrap_or_else(|p| p.into_inner());
     let Some(m) = master() else { return };
     let uri = m.uri.clone();
     let d = tmp("ros_hardening");

@@ -117,6 +117,10 @@ pub struct NodeSection {
     /// The pump trigger (empty: none published).
     pub pump_topic: String,
     pub pump_type: PumpType,
+    /// Fault injection (tests of the panic path): panic this long after
+    /// the start (s). Not part of the file.
+    #[serde(skip)]
+    pub panic_after_s: Option<f64>,
 }
 
 impl Default for NodeSection {
@@ -131,6 +135,7 @@ impl Default for NodeSection {
             task_state_topic: "~task_state".into(),
             pump_topic: "~pump".into(),
             pump_type: PumpType::Bool,
+            panic_after_s: None,
         }
     }
 }

@@ -18,7 +18,7 @@ use mocomp_loop::{
     Perception, Phase, Plant, ScanArrival, Slot, TrialStart,
 };
 use mocomp_perception::Segmenter;
-use mocomp_record::{RecordOptions, Recorder, RunInfo};
+use mocomp_record::{BackgroundRecorder, RecordOptions, Recorder, RunInfo};
 use mocomp_ros::msg::{Float64, Image, RosString};
 use mocomp_ros::{Node, Publisher, Subscriber};
 use std::collections::BTreeMap;
@@ -218,7 +218,7 @@ pub fn run_node(
     // Node time is ROS time less this origin; the recording's message
     // times are ROS time (Foxglove lines them up with other bags).
     let t0 = io::wall_s();
-    let mut recorder = match record {
+    let recorder = match record {
         Some(path) => Some(Recorder::create_with(
             path,
             &RunInfo {
@@ -231,6 +231,13 @@ pub fn run_node(
                 ..RecordOptions::default()
             },
         )?),
+        None => None,
+    };
+    // Off the command thread: compressing and flushing a B5-scan's chunk
+    // takes ~20 ms, which held the loop's commands (latency p99 193 ms
+    // against 45 ms unrecorded).
+    let mut recorder = match recorder {
+        Some(r) => Some(BackgroundRecorder::start(r)?),
         None => None,
     };
     let mut no = NoObserver;
@@ -308,6 +315,12 @@ pub fn run_node(
     let commands = plant.commands;
     run.close_task();
     let supervisor = (!run.supervisor_counts.is_empty()).then(|| run.supervisor_counts.clone());
+    if let Some(r) = recorder.as_ref().filter(|r| r.waits() > 0) {
+        log::warn!(
+            "{who}: the recording fell behind {} times (the loop waited for it)",
+            r.waits()
+        );
+    }
     let finished = recorder.map(|r| r.finish());
     counts.network = rn.stats().counts();
     summarise(&who, &counts, commands, supervisor, stats)?;
@@ -711,6 +724,9 @@ impl NodeLoop<'_> {
             let t = self.now();
             if self.hw.node.duration_s.is_some_and(|d| t >= d) {
                 return Ok(());
+            }
+            if let Some(p) = self.hw.node.panic_after_s.filter(|p| t >= *p) {
+                panic!("fault injection: --panic-after {p} s");
             }
             self.read_poses(plant, counts);
             while let Some(m) = tasks.requests.try_recv() {

@@ -45,7 +45,10 @@
 //! loses at most the scan in flight; [`open`] reads a cut file up to its last
 //! complete chunk and says so.
 
+pub mod background;
 pub mod schema;
+
+pub use background::BackgroundRecorder;
 
 use mcap::records::{MessageHeader, Metadata, Record};
 use mcap::WriteOptions;
