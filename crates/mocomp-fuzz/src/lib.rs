@@ -621,21 +621,6 @@ pub fn temp_path(stem: &str, ext: &str) -> PathBuf {
     ))
 }
 
-#[cfg(test)]
-mod tests {
-    #[test]
-    fn classes_blank_what_a_peer_chose() {
-        assert_eq!(
-            super::class_of("expected <value>, found <valuf>"),
-            "expected <value>, found <…>"
-        );
-        assert_eq!(
-            super::class_of("bad int `12x` at 345 (here)"),
-            "bad int `…` at # (…)"
-        );
-    }
-}
-
 /// Writes a report line set (for the binary and the tests).
 pub fn summary_line(r: &Report) -> String {
     format!(
@@ -654,3 +639,18 @@ pub fn summary_line(r: &Report) -> String {
 /// The header of [`summary_line`]'s columns.
 pub const SUMMARY_HEADER: &str =
     "target                  execs  crashes  hangs     exec/s  corpus  classes  slowest_ms";
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn classes_blank_what_a_peer_chose() {
+        assert_eq!(
+            super::class_of("expected <value>, found <valuf>"),
+            "expected <value>, found <…>"
+        );
+        assert_eq!(
+            super::class_of("bad int `12x` at 345 (here)"),
+            "bad int `…` at # (…)"
+        );
+    }
+}
