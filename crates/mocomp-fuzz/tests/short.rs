@@ -26,23 +26,11 @@ fn opts(name: &str) -> FuzzOptions {
     }
 }
 
-/// Defects of the `mcap` crate (0.26) that `mocomp_record::open` + `read`
-/// pass on: length arithmetic that overflows, and a chunk's declared size
-/// allocated as is. Reported, not fixed here (the reader is
-/// mocomp-record's); everything else must stay clean.
-fn known(target: &str, what: &str) -> bool {
-    target == "mcap"
-        && (what.contains("/mcap-0.")
-            || what.contains("memory allocation of")
-            || what.contains("capacity overflow"))
-}
-
 fn check(r: &Report) {
     eprintln!("{}", summary_line(r));
     let bad: Vec<_> = r
         .crashes
         .iter()
-        .filter(|f| !known(r.target, &f.what))
         .map(|f| format!("crash: {} (input {:?})", f.what, &f.input))
         .chain(
             r.hangs

@@ -666,10 +666,166 @@ pub fn open(path: &Path) -> Result<Recording, RecordError> {
     if map.len() < 8 || &map[..8] != b"\x89MCAP0\r\n" {
         return Err(err("not an MCAP file (bad magic)".into()));
     }
+    check_chunks(&map).map_err(err)?;
     Ok(Recording {
         path: path.to_path_buf(),
         map,
     })
+}
+
+/// Largest uncompressed chunk a recording may declare (ours hold one
+/// B5-scan, ~5 MB): the `mcap` reader allocates a chunk's declared size
+/// before decompressing it, so a corrupt size would abort the process.
+pub const MAX_CHUNK_BYTES: u64 = 256 << 20;
+
+/// Every complete chunk's declared uncompressed size within
+/// [`MAX_CHUNK_BYTES`] (a scan of the records without decompressing; a cut
+/// file's partial end is left to the reader, which reports the cut).
+fn check_chunks(map: &[u8]) -> Result<(), String> {
+    let scan = std::panic::catch_unwind(|| {
+        let mut buf = map;
+        let mut reader = mcap::sans_io::LinearReader::new_with_options(
+            mcap::sans_io::LinearReaderOptions::default()
+                .with_skip_end_magic(true)
+                .with_emit_chunks(true)
+                .with_record_length_limit(map.len()),
+        );
+        while let Some(event) = reader.next_event() {
+            match event {
+                Ok(mcap::sans_io::LinearReadEvent::ReadRequest(need)) => {
+                    let len = need.min(buf.len());
+                    reader.insert(len).copy_from_slice(&buf[..len]);
+                    reader.notify_read(len);
+                    buf = &buf[len..];
+                }
+                Ok(mcap::sans_io::LinearReadEvent::Record { data, opcode }) => {
+                    // A chunk: start and end times, then the uncompressed
+                    // size (u64 LE at bytes 16..24). Nothing is parsed.
+                    if opcode != mcap::records::op::CHUNK {
+                        continue;
+                    }
+                    let Some(b) = data.get(16..24) else {
+                        return Err("a chunk record cut short (a corrupt recording)".to_string());
+                    };
+                    let mut a = [0u8; 8];
+                    a.copy_from_slice(b);
+                    let size = u64::from_le_bytes(a);
+                    if size > MAX_CHUNK_BYTES {
+                        return Err(format!(
+                            "a chunk declares {size} bytes uncompressed, over the {MAX_CHUNK_BYTES}-byte cap (a corrupt recording)"
+                        ));
+                    }
+                }
+                Err(_) => break,
+            }
+        }
+        Ok(())
+    });
+    scan.unwrap_or_else(|p| {
+        Err(format!(
+            "corrupt recording (reading it panicked: {})",
+            panic_text(&p)
+        ))
+    })
+}
+
+/// Whether a record of `data` whose fields are, from `skip` bytes on,
+/// `strings` length-prefixed strings then a string-to-string map (a u32
+/// byte length, then key/value strings) has every length within the record.
+fn fields_fit(data: &[u8], skip: usize, strings: usize) -> bool {
+    let u32_at = |p: usize| -> Option<usize> {
+        let b = data.get(p..p.checked_add(4)?)?;
+        Some(u32::from_le_bytes([b[0], b[1], b[2], b[3]]) as usize)
+    };
+    // A length-prefixed field at `p` ending by `end`: where the next starts.
+    let field = |p: usize, end: usize| -> Option<usize> {
+        let n = u32_at(p)?;
+        let next = p.checked_add(4)?.checked_add(n)?;
+        (next <= end).then_some(next)
+    };
+    let mut p = skip;
+    for _ in 0..strings {
+        match field(p, data.len()) {
+            Some(next) => p = next,
+            None => return false,
+        }
+    }
+    let Some(map_end) = field(p, data.len()) else {
+        return false;
+    };
+    let mut q = p + 4;
+    while q < map_end {
+        match field(q, map_end).and_then(|v| field(v, map_end)) {
+            Some(next) => q = next,
+            None => return false,
+        }
+    }
+    true
+}
+
+/// The records of a mapped MCAP file, chunks unpacked, as the `mcap`
+/// crate's `ChunkFlattener` yields them but with every record's length
+/// capped at [`MAX_CHUNK_BYTES`]: the flattener reserves whatever length a
+/// record inside a chunk declares, so a corrupt one aborts the process.
+struct Records<'a> {
+    buf: &'a [u8],
+    reader: mcap::sans_io::LinearReader,
+}
+
+impl<'a> Records<'a> {
+    fn new(buf: &'a [u8]) -> Self {
+        Records {
+            buf,
+            reader: mcap::sans_io::LinearReader::new_with_options(
+                mcap::sans_io::LinearReaderOptions::default()
+                    .with_skip_end_magic(true)
+                    .with_record_length_limit(MAX_CHUNK_BYTES as usize),
+            ),
+        }
+    }
+}
+
+impl Iterator for Records<'_> {
+    type Item = mcap::McapResult<Record<'static>>;
+
+    fn next(&mut self) -> Option<Self::Item> {
+        while let Some(event) = self.reader.next_event() {
+            match event {
+                Ok(mcap::sans_io::LinearReadEvent::ReadRequest(need)) => {
+                    let len = need.min(self.buf.len());
+                    self.reader.insert(len).copy_from_slice(&self.buf[..len]);
+                    self.reader.notify_read(len);
+                    self.buf = &self.buf[len..];
+                }
+                Ok(mcap::sans_io::LinearReadEvent::Record { data, opcode }) => {
+                    // Only the records the reader uses are parsed, and those
+                    // with length-prefixed fields only once each length
+                    // fits the record (the parser allocates what a prefix
+                    // declares).
+                    let fits = match opcode {
+                        mcap::records::op::FOOTER | mcap::records::op::MESSAGE => true,
+                        mcap::records::op::CHANNEL => fields_fit(data, 4, 2),
+                        mcap::records::op::METADATA => fields_fit(data, 0, 1),
+                        _ => continue,
+                    };
+                    if !fits {
+                        return Some(Err(mcap::McapError::UnexpectedEof));
+                    }
+                    return Some(mcap::parse_record(opcode, data).map(|r| r.into_owned()));
+                }
+                Err(e) => return Some(Err(e)),
+            }
+        }
+        None
+    }
+}
+
+/// What a caught panic said.
+fn panic_text(p: &Box<dyn std::any::Any + Send>) -> String {
+    p.downcast_ref::<&str>()
+        .map(|s| s.to_string())
+        .or_else(|| p.downcast_ref::<String>().cloned())
+        .unwrap_or_else(|| "a panic".into())
 }
 
 #[derive(Deserialize)]
@@ -688,12 +844,19 @@ impl Recording {
 
     /// The `mocomp` metadata record.
     fn metadata(&self) -> Result<BTreeMap<String, String>, RecordError> {
-        let it = mcap::read::ChunkFlattener::new_with_options(
-            &self.map,
-            mcap::read::Options::IgnoreEndMagic.into(),
-        )
-        .map_err(|e| self.err(e.to_string()))?;
-        for r in it {
+        // A corrupt record the `mcap` reader's arithmetic trips over is a
+        // bad file, not a crash.
+        std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| self.metadata_inner()))
+            .unwrap_or_else(|p| {
+                Err(self.err(format!(
+                    "corrupt recording (reading it panicked: {})",
+                    panic_text(&p)
+                )))
+            })
+    }
+
+    fn metadata_inner(&self) -> Result<BTreeMap<String, String>, RecordError> {
+        for r in Records::new(&self.map) {
             match r {
                 Ok(Record::Metadata(m)) if m.name == "mocomp" => return Ok(m.metadata),
                 Ok(_) => {}
@@ -729,11 +892,22 @@ impl Recording {
         &self,
         f: &mut dyn FnMut(Item) -> Result<(), RecordError>,
     ) -> Result<ReadEnd, RecordError> {
-        let it = mcap::read::ChunkFlattener::new_with_options(
-            &self.map,
-            mcap::read::Options::IgnoreEndMagic.into(),
-        )
-        .map_err(|e| self.err(e.to_string()))?;
+        // A corrupt record the `mcap` reader's arithmetic trips over is a
+        // bad file, not a crash (a panic of `f` is reported the same way).
+        std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| self.read_inner(f)))
+            .unwrap_or_else(|p| {
+                Err(self.err(format!(
+                    "corrupt recording (reading it panicked: {})",
+                    panic_text(&p)
+                )))
+            })
+    }
+
+    fn read_inner(
+        &self,
+        f: &mut dyn FnMut(Item) -> Result<(), RecordError>,
+    ) -> Result<ReadEnd, RecordError> {
+        let it = Records::new(&self.map);
         let mut topics: BTreeMap<u16, String> = BTreeMap::new();
         let mut images: Vec<BScan> = Vec::new();
         let mut end = ReadEnd {
