@@ -5,8 +5,8 @@ use mocomp_core::{B5Scan, BScan, TipPosition, TipVelocity};
 use mocomp_experiment::{ExperimentConfig, LoopEvent, TrialStart};
 use mocomp_record::{Compression, Item, RecordOptions, Recorder, RunInfo};
 use mocomp_ros::msg::{
-    Float64, Header, Image, Log, PoseStamped, Quaternion, RosString, Time, Transform, TwistStamped,
-    Vector3,
+    Bool, Float64, Header, Image, Log, PoseStamped, Quaternion, RosString, Time, Transform,
+    TwistStamped, Vector3,
 };
 use mocomp_ros::tcpros::{self, FrameError};
 use mocomp_ros::xmlrpc::{self, s, HttpLimits, Value};
@@ -71,6 +71,15 @@ pub fn targets() -> Vec<Target> {
         msg_target::<Float64>("msg-float64", msg_float64_seeds),
         msg_target::<RosString>("msg-string", msg_string_seeds),
         msg_target::<Log>("msg-log", msg_log_seeds),
+        Target {
+            name: "msg-bool",
+            feeds: "RosMessage::from_bytes of std_msgs/Bool; a decoded value re-encodes to 0 or 1 (any non-zero byte is true, as rospy reads it)",
+            text: false,
+            isolate: false,
+            dictionary: &[],
+            seeds: msg_bool_seeds,
+            run: msg_bool_run,
+        },
         Target {
             name: "bscan-image",
             feeds: "Image::from_bytes, Image::to_gray8 (mono16 shift from the header's seq), BScan::from_row_major and mocomp_record::image_to_bscan",
@@ -477,6 +486,7 @@ fn tcpros_run(b: &[u8]) -> String {
         t if t == Transform::TYPE => decode_frames::<Transform>(&mut r, &mut class),
         t if t == TwistStamped::TYPE => decode_frames::<TwistStamped>(&mut r, &mut class),
         t if t == Log::TYPE => decode_frames::<Log>(&mut r, &mut class),
+        t if t == Bool::TYPE => decode_frames::<Bool>(&mut r, &mut class),
         t if t == Float64::TYPE => decode_frames::<Float64>(&mut r, &mut class),
         t if t == RosString::TYPE => decode_frames::<RosString>(&mut r, &mut class),
         t if t == Vector3::TYPE => decode_frames::<Vector3>(&mut r, &mut class),
@@ -622,6 +632,20 @@ fn msg_string_seeds() -> Vec<Vec<u8>> {
         .to_bytes(),
         RosString::default().to_bytes(),
     ]
+}
+fn msg_bool_seeds() -> Vec<Vec<u8>> {
+    vec![Bool { data: true }.to_bytes(), Bool::default().to_bytes()]
+}
+fn msg_bool_run(b: &[u8]) -> String {
+    let r = Bool::from_bytes(b);
+    if let Ok(m) = &r {
+        assert_eq!(
+            m.to_bytes(),
+            vec![u8::from(b[0] != 0)],
+            "std_msgs/Bool round trip"
+        );
+    }
+    ok_or_class(&r)
 }
 fn msg_log_seeds() -> Vec<Vec<u8>> {
     vec![log().to_bytes(), Log::default().to_bytes()]
