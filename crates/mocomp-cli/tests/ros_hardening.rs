@@ -6,6 +6,9 @@
 //! bad input, and a second node taking its name stops it with zero
 //! velocity. Without ROS this test fails unless `MOCOMP_SKIP_ROS=1`.
 
+mod common;
+
+use common::{spawn, tmp, wait_for};
 use mocomp_ros::msg::{Image, RosMessage, Vector3};
 use mocomp_ros::tcpros::{decode_header, encode_header, field, read_frame};
 use mocomp_ros::testing::master;
@@ -13,50 +16,9 @@ use mocomp_ros::xmlrpc::{self, s, Value};
 use mocomp_ros::{NetStats, Node, NodeOptions};
 use std::io::{Read, Write};
 use std::net::{TcpListener, TcpStream};
-use std::path::{Path, PathBuf};
-use std::process::{Child, Command};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
-
-struct Proc(Child);
-impl Drop for Proc {
-    fn drop(&mut self) {
-        let _ = self.0.kill();
-        let _ = self.0.wait();
-    }
-}
-
-fn tmp(name: &str) -> PathBuf {
-    let d = Path::new(env!("CARGO_TARGET_TMPDIR")).join(name);
-    let _ = std::fs::remove_dir_all(&d);
-    std::fs::create_dir_all(&d).unwrap();
-    d
-}
-
-fn spawn(args: &[&str], uri: &str, log: &Path) -> Proc {
-    let f = std::fs::File::create(log).unwrap();
-    Proc(
-        Command::new(env!("CARGO_BIN_EXE_mocomp"))
-            .args(args)
-            .env("ROS_MASTER_URI", uri)
-            .stdout(f.try_clone().unwrap())
-            .stderr(f)
-            .spawn()
-            .unwrap(),
-    )
-}
-
-fn wait_for(what: &str, secs: u64, mut f: impl FnMut() -> bool) {
-    let t0 = Instant::now();
-    while t0.elapsed() < Duration::from_secs(secs) {
-        if f() {
-            return;
-        }
-        std::thread::sleep(Duration::from_millis(50));
-    }
-    panic!("{what}: not within {secs} s");
-}
 
 fn percentile(v: &mut [f64], p: f64) -> f64 {
     v.sort_by(|a, b| a.total_cmp(b));

@@ -7,56 +7,15 @@
 //! requests on the task topic (`insert`, `inject`, `retract`). Without ROS
 //! this test fails unless `MOCOMP_SKIP_ROS=1`.
 
+mod common;
+
+use common::{json, sigterm, spawn, tmp};
 use mocomp_ros::msg::RosString;
 use mocomp_ros::testing::master;
 use mocomp_ros::{Node, NodeOptions};
-use std::path::{Path, PathBuf};
-use std::process::{Child, Command};
+use std::path::Path;
+use std::process::Command;
 use std::time::{Duration, Instant};
-
-struct Proc(Child);
-impl Drop for Proc {
-    fn drop(&mut self) {
-        let _ = self.0.kill();
-        let _ = self.0.wait();
-    }
-}
-
-fn tmp(name: &str) -> PathBuf {
-    let d = Path::new(env!("CARGO_TARGET_TMPDIR")).join(name);
-    let _ = std::fs::remove_dir_all(&d);
-    std::fs::create_dir_all(&d).unwrap();
-    d
-}
-
-fn spawn(args: &[&str], uri: &str, log: &Path) -> Proc {
-    let f = std::fs::File::create(log).unwrap();
-    Proc(
-        Command::new(env!("CARGO_BIN_EXE_mocomp"))
-            .args(args)
-            .env("ROS_MASTER_URI", uri)
-            .stdout(f.try_clone().unwrap())
-            .stderr(f)
-            .spawn()
-            .unwrap(),
-    )
-}
-
-fn sigterm(p: &mut Proc) {
-    // SAFETY: a signal to our own child.
-    unsafe {
-        libc::kill(p.0.id() as i32, libc::SIGTERM);
-    }
-    let t0 = Instant::now();
-    while p.0.try_wait().unwrap().is_none() {
-        assert!(t0.elapsed() < Duration::from_secs(20), "ignored SIGTERM");
-        std::thread::sleep(Duration::from_millis(50));
-    }
-}
-
-fn json(p: &Path) -> serde_json::Value {
-    serde_json::from_str(&std::fs::read_to_string(p).unwrap()).unwrap()
-}
 
 const CONFIG: &str = r#"
 name = "ros-injection"

@@ -5,61 +5,16 @@
 
 mod common;
 
-use common::tmp;
+use common::{json, sigterm, spawn, tmp};
 use mocomp_ros::msg::{Float64, Header, Image, RosString, Time, Vector3};
 use mocomp_ros::testing::{free_port, master};
 use mocomp_ros::{Node, NodeOptions};
-use std::path::Path;
-use std::process::{Child, Command, Stdio};
+use std::process::{Command, Stdio};
 use std::sync::Mutex;
 use std::time::{Duration, Instant};
 
 /// The loop runs in real time: one ROS test at a time.
 static SERIAL: Mutex<()> = Mutex::new(());
-
-struct Proc(Child);
-impl Drop for Proc {
-    fn drop(&mut self) {
-        let _ = self.0.kill();
-        let _ = self.0.wait();
-    }
-}
-
-fn spawn(args: &[&str], uri: &str, log: &Path) -> Proc {
-    let f = std::fs::File::create(log).unwrap();
-    Proc(
-        Command::new(env!("CARGO_BIN_EXE_mocomp"))
-            .args(args)
-            .env("ROS_MASTER_URI", uri)
-            .stdout(f.try_clone().unwrap())
-            .stderr(f)
-            .spawn()
-            .unwrap(),
-    )
-}
-
-fn sigterm(p: &mut Proc) -> std::process::ExitStatus {
-    // SAFETY: sending a signal to our own child.
-    unsafe {
-        libc::kill(p.0.id() as i32, libc::SIGTERM);
-    }
-    let t0 = Instant::now();
-    loop {
-        if let Some(s) = p.0.try_wait().unwrap() {
-            return s;
-        }
-        assert!(
-            t0.elapsed() < Duration::from_secs(20),
-            "process ignored SIGTERM"
-        );
-        std::thread::sleep(Duration::from_millis(50));
-    }
-}
-
-fn json(p: &Path) -> serde_json::Value {
-    let text = std::fs::read_to_string(p).unwrap_or_else(|e| panic!("{}: {e}", p.display()));
-    serde_json::from_str(&text).unwrap()
-}
 
 const CONFIG: &str = r#"
 name = "ros-loop"

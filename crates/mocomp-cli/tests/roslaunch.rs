@@ -5,26 +5,13 @@
 //! `rosnode kill` stops it with zero velocity as the last command the twin's
 //! robot received. Without ROS this test fails unless `MOCOMP_SKIP_ROS=1`.
 
+mod common;
+
+use common::{tmp, wait_for, Proc};
 use mocomp_ros::testing::master;
 use std::path::Path;
-use std::process::{Child, Command, Output, Stdio};
-use std::time::{Duration, Instant};
-
-/// A fresh, empty folder under the target's temporary directory.
-fn tmp(name: &str) -> std::path::PathBuf {
-    let d = Path::new(env!("CARGO_TARGET_TMPDIR")).join(name);
-    let _ = std::fs::remove_dir_all(&d);
-    std::fs::create_dir_all(&d).unwrap();
-    d
-}
-
-struct Proc(Child);
-impl Drop for Proc {
-    fn drop(&mut self) {
-        let _ = self.0.kill();
-        let _ = self.0.wait();
-    }
-}
+use std::process::{Command, Output, Stdio};
+use std::time::Duration;
 
 /// A ROS tool with the test's environment.
 fn ros_cmd(tool: &str, uri: &str, home: &Path) -> Command {
@@ -42,17 +29,6 @@ fn ros_cmd(tool: &str, uri: &str, home: &Path) -> Command {
 fn output(mut c: Command) -> String {
     let o: Output = c.stderr(Stdio::piped()).output().expect("a ROS tool runs");
     String::from_utf8_lossy(&o.stdout).to_string() + &String::from_utf8_lossy(&o.stderr)
-}
-
-fn wait_for(what: &str, secs: u64, mut f: impl FnMut() -> bool) {
-    let t0 = Instant::now();
-    while t0.elapsed() < Duration::from_secs(secs) {
-        if f() {
-            return;
-        }
-        std::thread::sleep(Duration::from_millis(250));
-    }
-    panic!("{what}: not within {secs} s");
 }
 
 const CONFIG: &str = r#"
