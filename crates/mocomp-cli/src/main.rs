@@ -567,7 +567,6 @@ fn report(
     })
 }
 
-/// The segmenter `opts` selects, starting from `current` (the config's).
 /// `--record-bscans`: which B-scans a recording stores.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
 pub(crate) enum BscansArg {
@@ -586,6 +585,7 @@ impl From<BscansArg> for mocomp_record::BscanPolicy {
     }
 }
 
+/// The segmenter `opts` selects, starting from `current` (the config's).
 pub(crate) fn segmenter_config(
     opts: &SegOpts,
     current: SegmenterConfig,

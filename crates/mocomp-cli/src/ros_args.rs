@@ -128,10 +128,11 @@ pub struct NodeArgs {
     /// Record everything to this MCAP file.
     #[arg(long)]
     record: Option<PathBuf>,
-    /// Which B-scans the recording stores: all, one-per-scan (the middle
-    /// B-scan of each B5-scan) or none; replay reproduces the commands with
-    /// each, but re-segments only with all.
-    #[arg(long, value_enum, default_value_t = BscansArg::All, requires = "record")]
+    /// Which B-scans the recording stores: one-per-scan (the default: the
+    /// middle B-scan of each B5-scan, ~400 MB a minute), all (~2.2 GB a
+    /// minute; needed to re-segment with another model) or none; replay
+    /// reproduces the commands with each.
+    #[arg(long, value_enum, default_value_t = BscansArg::OnePerScan, requires = "record")]
     record_bscans: BscansArg,
     /// Write the node's statistics (latency, counts) as JSON here on exit.
     #[arg(long)]
