@@ -9,6 +9,7 @@ mod dataset;
 mod eval;
 mod figures;
 mod floor_cmd;
+mod load;
 mod replay;
 mod report;
 mod ros_args;
@@ -219,6 +220,20 @@ enum Cmd {
     /// rospy does: __name:=, __ns:=, __log:=, __ip:=, from:=to remappings,
     /// _key:=value private parameters (docs/ros.md).
     Node(ros_args::NodeArgs),
+    /// A bounded CPU and memory-bandwidth load on this machine (every core
+    /// by default), stopping by itself: for measuring the loop on a busy
+    /// machine (docs/ros.md).
+    Load {
+        /// Busy threads (default: one per core).
+        #[arg(long)]
+        threads: Option<usize>,
+        /// Stop after this long (s, at most 3600).
+        #[arg(long, default_value_t = 60.0)]
+        seconds: f64,
+        /// Memory streamed through, in all (MB).
+        #[arg(long, default_value_t = 64)]
+        memory_mb: usize,
+    },
     /// The digital twin as ROS 1 nodes: an OCT publishing B-scans, a robot
     /// taking velocity commands and publishing its pose, and a syringe
     /// pump, in real time. Takes __name:=, __ns:=, __log:= and remappings.
@@ -431,6 +446,18 @@ fn dispatch(cli: Cli, ros: mocomp_ros::RosArgs) -> Result<()> {
             controller,
             out,
         } => replay::run(&file, &seg, controller, out.as_deref()),
+        Cmd::Load {
+            threads,
+            seconds,
+            memory_mb,
+        } => {
+            let n = threads
+                .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
+            eprintln!("load: {n} threads, {memory_mb} MB, {seconds} s");
+            let passes = load::run(n, seconds, memory_mb)?;
+            eprintln!("load: done ({passes} passes over the buffers)");
+            Ok(())
+        }
         Cmd::Node(args) => ros_args::node(&args, ros),
         Cmd::TwinNode(args) => ros_args::twin_node(&args, ros),
         Cmd::Compare {

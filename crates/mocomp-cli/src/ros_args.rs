@@ -141,6 +141,32 @@ pub struct NodeArgs {
     /// that a panic stops the robot).
     #[arg(long, hide = true)]
     panic_after: Option<f64>,
+    /// Real-time scheduling: auto (SCHED_FIFO where permitted, the default)
+    /// or off.
+    #[arg(long, value_enum)]
+    realtime: Option<RealtimeArg>,
+    /// The command thread's SCHED_FIFO priority (1-98, default 40).
+    #[arg(long)]
+    rt_priority: Option<i32>,
+    /// Pin the node to these CPUs (comma-separated).
+    #[arg(long, value_delimiter = ',')]
+    cpus: Option<Vec<usize>>,
+}
+
+/// `--realtime`.
+#[derive(clap::ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
+pub enum RealtimeArg {
+    Auto,
+    Off,
+}
+
+impl From<RealtimeArg> for mocomp_node::realtime::Realtime {
+    fn from(a: RealtimeArg) -> Self {
+        match a {
+            RealtimeArg::Auto => mocomp_node::realtime::Realtime::Auto,
+            RealtimeArg::Off => mocomp_node::realtime::Realtime::Off,
+        }
+    }
 }
 
 impl NodeArgs {
@@ -182,6 +208,15 @@ impl NodeArgs {
             hw.node.duration_s = self.duration;
         }
         hw.node.panic_after_s = self.panic_after;
+        if let Some(r) = self.realtime {
+            hw.node.realtime = r.into();
+        }
+        if let Some(p) = self.rt_priority {
+            hw.node.rt_priority = p;
+        }
+        if let Some(c) = &self.cpus {
+            hw.node.cpus.clone_from(c);
+        }
         hw.validate().map_err(user)?;
         Ok(hw)
     }
@@ -286,6 +321,11 @@ pub struct TwinNodeArgs {
     /// runner does (bleb, vitreous, RPE violation) and reports it.
     #[arg(long, default_value = "/mocomp/pump")]
     pump_topic: String,
+    /// Real-time scheduling for the simulated OCT, robot and pump (priority
+    /// 45, above the node's: real hardware does not wait for the node's
+    /// machine): auto or off.
+    #[arg(long, value_enum, default_value_t = RealtimeArg::Auto)]
+    realtime: RealtimeArg,
 }
 
 /// `mocomp twin-node`.
@@ -309,6 +349,7 @@ pub fn twin_node(a: &TwinNodeArgs, args: RosArgs) -> Result<()> {
         stats: a.stats.clone(),
         engaged_topic: a.engaged_topic.clone(),
         pump_topic: a.pump_topic.clone(),
+        realtime: a.realtime.into(),
     };
     settings.validate().map_err(user)?;
     let mut cfg = load_experiment(&a.experiment)?;

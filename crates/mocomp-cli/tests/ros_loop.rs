@@ -235,8 +235,12 @@ fn close_the_loop(name: &str, streams: bool) {
         tw["rms_error_um"].as_f64().unwrap(),
     );
     eprintln!(
-        "over ROS: max {max_ros:.2} um, RMS {rms_ros:.2} um; in process: max {max_in:.2} um, RMS {rms_in:.2} um; latency p50 {} ms, p99 {} ms",
-        nd["latency_ms_p50"], nd["latency_ms_p99"]
+        "over ROS: max {max_ros:.2} um, RMS {rms_ros:.2} um; in process: max {max_in:.2} um, RMS {rms_in:.2} um; latency p50 {:.2} ms, p99 {:.2} ms; command interval p50 {:.2} ms, p99 {:.2} ms, max {:.2} ms",
+        nd["latency_ms_p50"].as_f64().unwrap_or(f64::NAN),
+        nd["latency_ms_p99"].as_f64().unwrap_or(f64::NAN),
+        nd["command_interval_ms_p50"].as_f64().unwrap_or(f64::NAN),
+        nd["command_interval_ms_p99"].as_f64().unwrap_or(f64::NAN),
+        nd["command_interval_ms_max"].as_f64().unwrap_or(f64::NAN),
     );
     assert!(
         max_ros <= 2.0 * max_in,

@@ -117,6 +117,14 @@ pub struct NodeSection {
     /// The pump trigger (empty: none published).
     pub pump_topic: String,
     pub pump_type: PumpType,
+    /// Real-time scheduling: `auto` (SCHED_FIFO where permitted, else a
+    /// warning) or `off`.
+    pub realtime: crate::realtime::Realtime,
+    /// The command thread's SCHED_FIFO priority (1-98; perception runs 10
+    /// below).
+    pub rt_priority: i32,
+    /// Pin the node to these CPUs (empty: all).
+    pub cpus: Vec<usize>,
     /// Fault injection (tests of the panic path): panic this long after
     /// the start (s). Not part of the file.
     #[serde(skip)]
@@ -135,6 +143,9 @@ impl Default for NodeSection {
             task_state_topic: "~task_state".into(),
             pump_topic: "~pump".into(),
             pump_type: PumpType::Bool,
+            realtime: crate::realtime::Realtime::Auto,
+            rt_priority: 40,
+            cpus: Vec::new(),
             panic_after_s: None,
         }
     }
@@ -290,6 +301,12 @@ impl NodeConfig {
         let a = self.robot.needle_axis;
         if !(a.iter().all(|v| v.is_finite()) && a.iter().map(|v| v * v).sum::<f64>() > 1e-12) {
             return bad("robot.needle_axis must be a non-zero vector".into());
+        }
+        if !(1..=98).contains(&self.node.rt_priority) {
+            return bad(format!(
+                "node.rt_priority must be 1..=98, got {}",
+                self.node.rt_priority
+            ));
         }
         if !(self.robot.retract_um.is_finite() && self.robot.retract_um > 0.0) {
             return bad("robot.retract_um must be a positive distance".into());

@@ -18,6 +18,7 @@ pub mod io;
 pub mod logging;
 pub mod node;
 pub mod params;
+pub mod realtime;
 pub mod task;
 pub mod twin_node;
 pub mod worker;

@@ -230,6 +230,8 @@ impl Drop for Rosout {
 }
 
 fn drain(rx: Receiver<Line>, mut publ: Publisher<Log>, name: String, topics: Vec<String>) {
+    // Never at the command thread's priority.
+    crate::realtime::set_normal();
     let mut seq = 0u32;
     for l in rx {
         seq = seq.wrapping_add(1);

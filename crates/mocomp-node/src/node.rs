@@ -6,6 +6,7 @@
 use crate::config::NodeConfig;
 use crate::config::{PumpType, StartTask};
 use crate::io::{self, PoseIn, Problems, PumpOut, VelocityOut};
+use crate::realtime;
 use crate::task::{self, TaskRequest};
 use crate::worker::{BscanJob, Done, PerceptionWorker, PIPELINE_DEPTH};
 use crate::NodeError;
@@ -62,6 +63,10 @@ struct RosPlant<'a> {
     /// Wall-clock times of the commands sent since the node last took them
     /// (the latency figures: last B-scan to command).
     sent_at_s: Vec<f64>,
+    /// The loop's last command (wall clock, s) and the intervals between
+    /// its commands (ms): the command period as the robot sees it.
+    last_sent_s: Option<f64>,
+    intervals_ms: Vec<f64>,
 }
 
 impl Plant for RosPlant<'_> {
@@ -73,6 +78,9 @@ impl Plant for RosPlant<'_> {
         self.vel.send(v, self.z_sign, now_s);
         self.commands += 1;
         self.sent_at_s.push(now_s);
+        if let Some(last) = self.last_sent_s.replace(now_s) {
+            self.intervals_ms.push((now_s - last) * 1000.0);
+        }
         Ok(())
     }
 }
@@ -91,6 +99,8 @@ fn percentile(v: &mut [f64], p: f64) -> f64 {
 struct Counts {
     /// The tasks' states, in order.
     tasks: Vec<String>,
+    /// Intervals between the loop's commands (ms).
+    intervals_ms: Vec<f64>,
     scans_used: u64,
     latencies_ms: Vec<f64>,
     problems: Problems,
@@ -190,7 +200,15 @@ pub fn run_node(
     // them one at a time and the controller uses them.
     let uses_bscans = trial_controller(cfg, cfg.seed)?.uses_bscans();
     let stream = cfg.pipeline.stream_bscans && perception.streams() && uses_bscans;
-    let mut worker = PerceptionWorker::new(perception, &g)?;
+    // Before any other thread starts: they inherit the command thread's
+    // scheduling (the ROS I/O threads keep it, perception runs below it,
+    // the recorder and the log mirror go back to normal).
+    let sched = realtime::apply(hw.node.realtime, hw.node.rt_priority, &hw.node.cpus);
+    let mut worker = PerceptionWorker::new(
+        perception,
+        &g,
+        sched.fifo_priority.map(realtime::perception_priority),
+    )?;
 
     let rn = io::connect(&hw.ros, &hw.node.name)?;
     let who = rn.name().to_string();
@@ -257,6 +275,11 @@ pub fn run_node(
         tasks.requests.topic(),
         if hw.node.pump_topic.is_empty() { "(none)".to_string() } else { rn.resolve(&hw.node.pump_topic) },
     );
+    if sched.fifo_priority.is_none() && hw.node.realtime == realtime::Realtime::Auto {
+        log::warn!("{who}: scheduling: {sched}: commands can be late when the machine is busy");
+    } else {
+        log::info!("{who}: scheduling: {sched}");
+    }
     if stream {
         log::info!("{who}: B-scans stream: each is measured as it arrives");
     } else if cfg.pipeline.stream_bscans {
@@ -271,6 +294,8 @@ pub fn run_node(
         z_sign: hw.robot.z_sign,
         commands: 0,
         sent_at_s: Vec::with_capacity(8),
+        last_sent_s: None,
+        intervals_ms: Vec::with_capacity(1 << 16),
     };
     let mut counts = Counts::default();
     let mut run = NodeLoop {
@@ -313,6 +338,7 @@ pub fn run_node(
         p.send(false);
     }
     let commands = plant.commands;
+    counts.intervals_ms = std::mem::take(&mut plant.intervals_ms);
     run.close_task();
     let supervisor = (!run.supervisor_counts.is_empty()).then(|| run.supervisor_counts.clone());
     if let Some(r) = recorder.as_ref().filter(|r| r.waits() > 0) {
@@ -342,8 +368,14 @@ fn summarise(
 ) -> Result<(), NodeError> {
     let mut lat = counts.latencies_ms.clone();
     let (p50, p99) = (percentile(&mut lat, 0.5), percentile(&mut lat, 0.99));
+    let mut iv = counts.intervals_ms.clone();
+    let (i50, i99, imax) = (
+        percentile(&mut iv, 0.5),
+        percentile(&mut iv, 0.99),
+        percentile(&mut iv, 1.0),
+    );
     log::info!(
-        "{who}: {} B5-scans, {commands} commands; latency last B-scan -> command p50 {p50:.2} ms, p99 {p99:.2} ms; problems {:?}; network {:?}",
+        "{who}: {} B5-scans, {commands} commands; latency last B-scan -> command p50 {p50:.2} ms, p99 {p99:.2} ms; command interval p50 {i50:.2} ms, p99 {i99:.2} ms, max {imax:.2} ms; problems {:?}; network {:?}",
         counts.scans_used, counts.problems.counts, counts.network
     );
     let Some(path) = stats else {
@@ -355,6 +387,9 @@ fn summarise(
         "latency_ms_p50": p50,
         "latency_ms_p99": p99,
         "latency_ms": counts.latencies_ms,
+        "command_interval_ms_p50": i50,
+        "command_interval_ms_p99": i99,
+        "command_interval_ms_max": imax,
         "problems": counts.problems.counts,
         "network": counts.network,
         "supervisor": supervisor,
@@ -385,6 +420,8 @@ struct Active {
     /// depth with the pump off until `inject SECONDS`).
     pump_armed: bool,
     pump_on: bool,
+    /// A measured scan has reached this task's loop.
+    fed: bool,
 }
 
 /// What the node is doing.
@@ -545,6 +582,7 @@ impl NodeLoop<'_> {
             kind,
             pump_armed,
             pump_on: false,
+            fed: false,
         }));
         let what = match &cfg.task {
             TaskConfig::Injection {
@@ -790,7 +828,13 @@ impl NodeLoop<'_> {
                 }
             }
             let t = io::wall_s() - self.t0;
-            if self.started {
+            // Between-scan commands once the task has had a measured scan:
+            // before that the stale-data rule would count the data's age
+            // from the task's start and retract a robot that never moved
+            // (an OCT that starts publishing a second late, a machine busy
+            // at start-up).
+            a.fed |= !driver.delivered().is_empty();
+            if self.started && a.fed {
                 driver.tick(t, plant, obs)?;
             }
             for f in driver.take_interventions() {

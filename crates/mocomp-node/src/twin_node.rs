@@ -48,6 +48,8 @@ pub struct TwinNodeSettings {
     pub engaged_topic: String,
     /// The pump trigger the twin's syringe pump obeys (`std_msgs/Bool`).
     pub pump_topic: String,
+    /// Real-time scheduling of the simulated hardware (SCHED_FIFO 45).
+    pub realtime: crate::realtime::Realtime,
 }
 
 impl TwinNodeSettings {
@@ -171,8 +173,12 @@ pub fn run_twin_node(cfg: &ExperimentConfig, s: &TwinNodeSettings) -> Result<(),
         Twin::new(&cfg.twin, motion, seed, true).map_err(|e| NodeError::Config(e.to_string()))?;
     // The same start as an in-process run of this seed.
     mocomp_experiment::runner::place_tip(cfg, &mut twin, seed);
+    // The simulated hardware, like real hardware on its own machine, does
+    // not wait behind the node (45: above the node's default 40).
+    let sched = crate::realtime::apply(s.realtime, 45, &[]);
     let rn = io::connect(&s.ros, &s.name)?;
     let who = rn.name().to_string();
+    log::info!("{who}: scheduling: {sched}");
     let mut topics = TwinTopics {
         images: rn.advertise(&s.ros.image_topic, false)?,
         pose: if s.ros.crtk {

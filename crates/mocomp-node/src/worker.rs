@@ -71,7 +71,13 @@ pub struct MeasuredScan {
 pub const PIPELINE_DEPTH: usize = 3;
 
 impl PerceptionWorker {
-    pub fn new(mut perception: Perception, g: &ScanGeometry) -> Result<Self, NodeError> {
+    /// `fifo`: the perception thread's SCHED_FIFO priority (`None`: as its
+    /// creator).
+    pub fn new(
+        mut perception: Perception,
+        g: &ScanGeometry,
+        fifo: Option<i32>,
+    ) -> Result<Self, NodeError> {
         // Room for every job and result of PIPELINE_DEPTH B5-scans, B-scan
         // by B-scan: the command thread never blocks on a full queue.
         let n = g.n_bscans + 2;
@@ -80,6 +86,11 @@ impl PerceptionWorker {
         let handle = std::thread::Builder::new()
             .name("perception".into())
             .spawn(move || {
+                if let Some(p) = fifo {
+                    if let Err(e) = crate::realtime::set_fifo(p) {
+                        log::warn!("perception thread: {e}");
+                    }
+                }
                 // The B5-scan being streamed in.
                 let mut frame: Option<B5Scan> = None;
                 for job in jobs_rx {
@@ -218,7 +229,7 @@ mod tests {
     fn the_perception_thread_keeps_order_and_bounds_the_pipeline() {
         let g = mocomp_core::ScanGeometry::default();
         let seg = segmenters().make(&SegmenterConfig::Classical, 1).unwrap();
-        let mut w = PerceptionWorker::new(Perception::new(seg, &g, 1), &g).unwrap();
+        let mut w = PerceptionWorker::new(Perception::new(seg, &g, 1), &g, None).unwrap();
         for k in 0..PIPELINE_DEPTH {
             let mut scan = w.take_buffer().expect("a free buffer");
             scan.seq = k as u64;
@@ -263,7 +274,7 @@ mod tests {
         let g = *twin.geometry();
         let worker = |g: &mocomp_core::ScanGeometry| {
             let seg = segmenters().make(&SegmenterConfig::Classical, 1).unwrap();
-            PerceptionWorker::new(Perception::new(seg, g, 1), g).unwrap()
+            PerceptionWorker::new(Perception::new(seg, g, 1), g, None).unwrap()
         };
         let (mut ws, mut ww) = (worker(&g), worker(&g));
         let wait = |w: &mut PerceptionWorker| loop {

@@ -75,13 +75,23 @@ fn writer(
 impl BackgroundRecorder {
     /// Moves `r` to a writer thread.
     pub fn start(r: Recorder) -> Result<BackgroundRecorder, RecordError> {
+        Self::start_with(r, || {})
+    }
+
+    /// [`Self::start`], the writer thread first running `on_start` (the
+    /// node puts it back under normal scheduling: threads inherit their
+    /// creator's real-time priority).
+    pub fn start_with(r: Recorder, on_start: fn()) -> Result<BackgroundRecorder, RecordError> {
         let (tx, rx) = sync_channel(QUEUE_LEN);
         let failed = Arc::new(Mutex::new(None));
         let scans_queued = Arc::new(AtomicUsize::new(0));
         let (f, q) = (failed.clone(), scans_queued.clone());
         let thread = std::thread::Builder::new()
             .name("recorder".into())
-            .spawn(move || writer(r, rx, f, q))
+            .spawn(move || {
+                on_start();
+                writer(r, rx, f, q)
+            })
             .map_err(|e| RecordError::Write {
                 path: Default::default(),
                 what: format!("cannot start the recording thread: {e}"),
