@@ -8,7 +8,7 @@
 
 mod common;
 
-use common::{spawn, tmp, wait_for};
+use common::{json, sigterm, spawn, tmp, wait_for, Proc};
 use mocomp_ros::msg::{Image, RosMessage, Vector3};
 use mocomp_ros::tcpros::{decode_header, encode_header, field, read_frame};
 use mocomp_ros::testing::master;
@@ -16,6 +16,7 @@ use mocomp_ros::xmlrpc::{self, s, Value};
 use mocomp_ros::{NetStats, Node, NodeOptions};
 use std::io::{Read, Write};
 use std::net::{TcpListener, TcpStream};
+use std::path::Path;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
@@ -158,17 +159,14 @@ fn truncating_publisher(uri: &str, topic: &str, frame_len: u32, sent: usize) {
 /// The loop runs in real time: one of these tests at a time.
 static SERIAL: Mutex<()> = Mutex::new(());
 
-#[test]
-fn a_panic_in_the_node_stops_the_robot() {
-    let _g = SERIAL.lock().unwrap_or_else(|p| p.into_inner());
-    let Some(m) = master() else { return };
-    let uri = m.uri.clone();
-    let d = tmp("ros_panic");
+/// The twin-node (its figures to `d/twin.json`) and the node with
+/// `node_extra`, on the test's config, their logs in `d`.
+fn start_loop(d: &Path, uri: &str, node_extra: &[&str]) -> (Proc, Proc) {
     let cfg = d.join("loop.toml");
     std::fs::write(&cfg, CONFIG).unwrap();
     let cfg_s = cfg.to_str().unwrap();
     let twin_stats = d.join("twin.json");
-    let mut twin = spawn(
+    let twin = spawn(
         &[
             "twin-node",
             cfg_s,
@@ -177,33 +175,34 @@ fn a_panic_in_the_node_stops_the_robot() {
             "--stats",
             twin_stats.to_str().unwrap(),
         ],
-        &uri,
+        uri,
         &d.join("twin.log"),
     );
-    let mut node = spawn(
-        &["node", "--config", cfg_s, "--panic-after", "8"],
-        &uri,
-        &d.join("node.log"),
-    );
+    let mut args = vec!["node", "--config", cfg_s];
+    args.extend_from_slice(node_extra);
+    let node = spawn(&args, uri, &d.join("node.log"));
+    (twin, node)
+}
+
+#[test]
+fn a_panic_in_the_node_stops_the_robot() {
+    let _g = SERIAL.lock().unwrap_or_else(|p| p.into_inner());
+    let Some(m) = master() else { return };
+    let uri = m.uri.clone();
+    let d = tmp("ros_panic");
+    let (mut twin, mut node) = start_loop(&d, &uri, &["--panic-after", "8"]);
     wait_for("the node to panic", 40, || {
         node.0.try_wait().ok().flatten().is_some()
     });
     let status = node.0.wait().unwrap();
     std::thread::sleep(Duration::from_millis(500));
-    // SAFETY: a signal to our own child.
-    unsafe {
-        libc::kill(twin.0.id() as i32, libc::SIGTERM);
-    }
-    wait_for("the twin to end", 20, || {
-        twin.0.try_wait().ok().flatten().is_some()
-    });
+    sigterm(&mut twin);
     let log = std::fs::read_to_string(d.join("node.log")).unwrap();
     assert!(
         !status.success() && log.contains("fault injection"),
         "{status:?}\n{log}"
     );
-    let tw: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(&twin_stats).unwrap()).unwrap();
+    let tw = json(&d.join("twin.json"));
     assert!(tw["commands_received"].as_u64().unwrap() > 100, "{tw}");
     assert!(
         tw["driven_s"].as_f64().unwrap_or(0.0) > 1.0,
@@ -223,36 +222,8 @@ fn hostile_input_never_stops_the_node_or_its_command_period() {
     let Some(m) = master() else { return };
     let uri = m.uri.clone();
     let d = tmp("ros_hardening");
-    let cfg = d.join("loop.toml");
-    std::fs::write(&cfg, CONFIG).unwrap();
-    let cfg_s = cfg.to_str().unwrap();
-    let twin_stats = d.join("twin.json");
     let node_stats = d.join("node.json");
-    let _twin = spawn(
-        &[
-            "twin-node",
-            cfg_s,
-            "--duration",
-            "60",
-            "--command-timeout",
-            "0",
-            "--stats",
-            twin_stats.to_str().unwrap(),
-        ],
-        &uri,
-        &d.join("twin.log"),
-    );
-    let mut node = spawn(
-        &[
-            "node",
-            "--config",
-            cfg_s,
-            "--stats",
-            node_stats.to_str().unwrap(),
-        ],
-        &uri,
-        &d.join("node.log"),
-    );
+    let (_twin, mut node) = start_loop(&d, &uri, &["--stats", node_stats.to_str().unwrap()]);
     // A listener of the commands: their arrival times.
     let me = Node::new(NodeOptions::new(&uri, "/listener")).unwrap();
     let cmds = me

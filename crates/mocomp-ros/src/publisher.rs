@@ -294,10 +294,6 @@ impl<T: RosMessage> Publisher<T> {
     pub fn publish(&mut self, msg: &T) {
         self.buf.clear();
         msg.encode(&mut self.buf);
-        self.publish_encoded_inner();
-    }
-
-    fn publish_encoded_inner(&mut self) {
         let sh = &self.shared;
         let mut conns = lock(&sh.conns);
         conns.retain(|c| !c.closed.load(Ordering::SeqCst));

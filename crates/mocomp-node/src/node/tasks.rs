@@ -59,14 +59,32 @@ pub(super) enum Pending {
 /// A task under way.
 pub(super) struct Active {
     pub(super) driver: Driver,
-    /// `hold`, `insert`, `inject`.
-    pub(super) kind: &'static str,
-    /// Whether the pump runs in the injection phase (an `insert` holds the
-    /// depth with the pump off until `inject SECONDS`).
-    pub(super) pump_armed: bool,
+    pub(super) kind: TaskKind,
     pub(super) pump_on: bool,
+    /// "At depth" said (an `insert` holding its depth).
+    pub(super) at_depth_said: bool,
     /// A measured scan has reached this task's loop.
     pub(super) fed: bool,
+}
+
+/// What a task does. The pump runs in the injection phase of an `Inject`
+/// only: an `Insert` holds its depth with the pump off until `inject
+/// SECONDS` makes it an `Inject`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(super) enum TaskKind {
+    Hold,
+    Insert,
+    Inject,
+}
+
+impl std::fmt::Display for TaskKind {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            TaskKind::Hold => "hold",
+            TaskKind::Insert => "insert",
+            TaskKind::Inject => "inject",
+        })
+    }
 }
 
 /// What the node is doing.
@@ -124,26 +142,25 @@ impl NodeLoop<'_> {
         counts: &mut Counts,
     ) -> Result<(), NodeError> {
         let Some(p) = self.pending else { return Ok(()) };
-        let (cfg, kind, pump_armed) = match p {
+        let (cfg, kind) = match p {
             Pending::Config => (
                 self.base.clone(),
                 if matches!(self.base.task, TaskConfig::Injection { .. }) {
-                    "inject"
+                    TaskKind::Inject
                 } else {
-                    "hold"
+                    TaskKind::Hold
                 },
-                true,
             ),
             Pending::Request(r) => {
                 let Some(c) = task::config_for(self.base, r) else {
                     return Ok(());
                 };
                 let kind = match r {
-                    TaskRequest::Hold => "hold",
-                    TaskRequest::Insert { .. } => "insert",
-                    _ => "inject",
+                    TaskRequest::Hold => TaskKind::Hold,
+                    TaskRequest::Insert { .. } => TaskKind::Insert,
+                    _ => TaskKind::Inject,
                 };
-                (c, kind, kind == "inject")
+                (c, kind)
             }
         };
         let injection = matches!(cfg.task, TaskConfig::Injection { .. });
@@ -177,8 +194,8 @@ impl NodeLoop<'_> {
         self.mode = Mode::Task(Box::new(Active {
             driver: Driver::new(trial, lp).with_predictions(),
             kind,
-            pump_armed,
             pump_on: false,
+            at_depth_said: false,
             fed: false,
         }));
         let what = match &cfg.task {
@@ -191,7 +208,7 @@ impl NodeLoop<'_> {
                 "{kind}: inserting to relative depth {target_depth} along ({:.3}, {:.3}){}",
                 axis.0,
                 axis.1,
-                if pump_armed {
+                if kind == TaskKind::Inject {
                     format!(
                         ", then {:.1} s of injection",
                         60.0 * volume_ml / rate_ml_per_min
@@ -262,11 +279,10 @@ impl NodeLoop<'_> {
                 seconds,
             } => {
                 let ok = match &mut self.mode {
-                    Mode::Task(a) if a.kind == "insert" => {
+                    Mode::Task(a) if a.kind == TaskKind::Insert => {
                         let took = a.driver.restart_injection(t, seconds);
                         if took {
-                            a.kind = "inject";
-                            a.pump_armed = true;
+                            a.kind = TaskKind::Inject;
                         }
                         took
                     }
@@ -367,18 +383,13 @@ impl NodeLoop<'_> {
         }
         let phase = a.driver.command_loop().phase();
         if over.is_none() && phase == Phase::Inject {
-            if a.pump_armed {
+            if a.kind == TaskKind::Inject {
                 self.set_pump(tasks, &mut a, true);
                 if a.driver.end_injection(t, obs)? {
                     over = Some("inject: done (volume delivered); stopped".into());
                 }
-            } else if a.kind == "insert"
-                && !a.pump_on
-                && counts
-                    .tasks
-                    .last()
-                    .is_some_and(|s| !s.starts_with("insert: at depth"))
-            {
+            } else if !a.at_depth_said {
+                a.at_depth_said = true;
                 self.say_state(tasks, "insert: at depth, holding it (pump off)", counts);
             }
         }
