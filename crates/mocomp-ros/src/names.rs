@@ -155,15 +155,7 @@ impl Names {
         let ns = canonical(args.namespace.as_deref().or(env_namespace).unwrap_or("/"));
         let base = args.name.as_deref().unwrap_or(name);
         check(base, base)?;
-        let node = if base.starts_with('/')
-            && args.name.is_none()
-            && args.namespace.is_none()
-            && env_namespace.is_none()
-        {
-            canonical(base)
-        } else {
-            join(&ns, base)
-        };
+        let node = join(&ns, base);
         let mut n = Names {
             namespace: ns,
             node,
